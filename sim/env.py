@@ -1,0 +1,490 @@
+"""Many UR5 block worlds on MuJoCo Warp, advanced in lockstep by pick/place primitives.
+
+One :class:`BatchedEnv` holds ``nworld`` copies of the scene on one Warp device (``cpu`` or
+``cuda:N``). ``step(xy)`` executes one primitive in every world at once: a pick at ``(x, y)`` when
+the hand is empty, a place when it holds an object (the paper's convention). A primitive is a fixed
+waypoint schedule (home → 10 cm above the target → target → close/open → lift → home → settle)
+whose per-world joint keyframes come from batched analytic IK, so all worlds stay in lockstep and a
+whole primitive is one CUDA graph on a GPU. Grasps hold by contact and friction only.
+
+Host-side bookkeeping (policies, goal checks) uses numpy; device state is read through zero-copy
+torch views of the Warp arrays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import mujoco_warp as mjw
+import numpy as np
+import torch
+import warp as wp
+
+from sim import ik
+from sim.blocks import BLOCK_SPECS, WORKSPACE_X, WORKSPACE_Y, block_sizes
+from sim.scene import ARM_KP, ARM_KV, FINGER_STROKE, HOME_QPOS, TOOL_OFFSET, SceneConfig, build_model
+
+PRE_HEIGHT = 0.10
+"""Height of the pre-grasp / pre-place pose above the target [m]."""
+PICK_DEPTH = 0.015
+"""A pick closes this far below the highest point found at (x, y) (the middle of a 3 cm block)."""
+MIN_TCP_Z = 0.012
+"""Lowest allowed TCP height: finger tips stay 2 mm above the table."""
+PLACE_CLEARANCE = 0.006
+"""A place releases the held block this far above the highest point under it [m]."""
+HEIGHT_WINDOW = 0.01
+"""Half width of the square window searched for the highest point at (x, y) [m]."""
+GRIPPER_OPEN = 0.0075
+"""Finger position for an open hand: a 6 cm gap."""
+GRIPPER_RELEASE = 0.015
+"""Finger position after a place: a 4.5 cm gap, so fingers don't push neighbouring blocks."""
+TOUCH_DIST = 0.002
+"""A contact closer than this counts as a finger touching an object [m]."""
+MAX_QVEL = 100.0
+_GEOMGROUP_SCENE = mjw.vec6(1, 0, 0, 0, 0, 0) if hasattr(mjw, "vec6") else \
+    wp.types.vector(6, float)(1.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+MAX_PENETRATION = 0.01
+
+
+@dataclass
+class Schedule:
+    """Physics steps of each phase of a primitive."""
+
+    approach: int = 130
+    descend: int = 70
+    grip: int = 40
+    lift: int = 70
+    retreat: int = 130
+    settle: int = 40
+
+    def segments(self) -> tuple[int, ...]:
+        """Steps of the six interpolation segments, in order."""
+        return (self.approach, self.descend, self.grip, self.lift, self.retreat, self.settle)
+
+    @property
+    def total(self) -> int:
+        """Physics steps of one primitive."""
+        return sum(self.segments())
+
+
+@dataclass
+class EnvConfig:
+    """Everything that defines a batch of worlds."""
+
+    env: str = "cubes"
+    nworld: int = 4
+    device: str = "cpu"
+    seed: int = 0
+    colors: str = "single"
+    random_yaw: bool = False
+    """Random initial block yaw; the gripper's yaw stays 0, so default is axis-aligned blocks."""
+    nconmax: int = 48
+    """Contacts per world. Measured peak in Shapes with all 8 blocks stacked and a grasp: see
+    benchmarks/RESULTS.md; overflowing worlds are flagged unstable, never used silently."""
+    njmax: int = 192
+    """Constraint rows per world (elliptic contacts take up to 6 rows each)."""
+    schedule: Schedule = field(default_factory=Schedule)
+
+
+def default_config() -> EnvConfig:
+    """A 4-world Cubes batch on the CPU."""
+    return EnvConfig()
+
+
+@dataclass
+class StepResult:
+    """What one primitive did in each world (numpy arrays of length nworld)."""
+
+    was_place: np.ndarray
+    ik_failed: np.ndarray
+    """The target was unreachable; the arm stayed home and the action did nothing."""
+    held: np.ndarray
+    """(nworld, nobj) objects held between both fingers after the primitive."""
+    unstable: np.ndarray
+    """NaN, runaway velocity, deep penetration or contact/constraint overflow in this world."""
+
+
+@wp.kernel
+def _set_ctrl(
+    keys: wp.array3d(dtype=float),
+    seg_end: wp.array(dtype=int),
+    t_arr: wp.array(dtype=int),
+    ff_gain: wp.array(dtype=float),
+    dt: float,
+    ctrl: wp.array2d(dtype=float),
+):
+    w, j = wp.tid()
+    t = t_arr[0]
+    nseg = seg_end.shape[0]
+    k = int(0)
+    start = int(0)
+    for i in range(nseg - 1):
+        if t >= seg_end[i]:
+            k = i + 1
+            start = seg_end[i]
+    length = float(wp.max(seg_end[k] - start, 1))
+    s = wp.clamp(float(t + 1 - start) / length, 0.0, 1.0)
+    u = s * s * (3.0 - 2.0 * s)
+    du_dt = 6.0 * s * (1.0 - s) / (length * dt)
+    delta = keys[w, k + 1, j] - keys[w, k, j]
+    ctrl[w, j] = keys[w, k, j] + u * delta + ff_gain[j] * du_dt * delta
+
+
+@wp.kernel
+def _tick(t_arr: wp.array(dtype=int)):
+    t_arr[0] = t_arr[0] + 1
+
+
+@wp.kernel
+def _finger_touch(
+    nacon: wp.array(dtype=int),
+    contact_geom: wp.array(dtype=wp.vec2i),
+    contact_dist: wp.array(dtype=float),
+    contact_world: wp.array(dtype=int),
+    geom_obj: wp.array(dtype=int),
+    pad_left: int,
+    pad_right: int,
+    touch: wp.array3d(dtype=int),
+    min_dist: wp.array(dtype=float),
+):
+    i = wp.tid()
+    if i >= nacon[0]:
+        return
+    g = contact_geom[i]
+    w = contact_world[i]
+    dist = contact_dist[i]
+    wp.atomic_min(min_dist, w, dist)
+    if dist > TOUCH_DIST:
+        return
+    side = int(-1)
+    obj = int(-1)
+    if g[0] == pad_left or g[1] == pad_left:
+        side = 0
+    if g[0] == pad_right or g[1] == pad_right:
+        side = 1
+    if side >= 0:
+        obj = wp.max(geom_obj[g[0]], geom_obj[g[1]])
+    if obj >= 0:
+        touch[w, obj, side] = 1
+
+
+class BatchedEnv:
+    """``nworld`` UR5 block worlds on one device, driven by ``step(xy)`` pick/place primitives."""
+
+    def __init__(self, config: EnvConfig) -> None:
+        if config.nworld < 1:
+            raise ValueError(f"nworld must be >= 1, got {config.nworld}")
+        self.config = config
+        self.device = wp.get_device(config.device)
+        self.torch_device = torch.device("cuda", self.device.ordinal) if self.device.is_cuda \
+            else torch.device("cpu")
+        self.scene_config = SceneConfig(env=config.env, colors=config.colors)
+        self.mj_model, self.index = build_model(self.scene_config)
+        self.kinds = self.index.kinds
+        self.nobj = len(self.kinds)
+        self.sizes = block_sizes(self.kinds)
+        self.rng = np.random.default_rng(config.seed)
+        nworld = config.nworld
+        with wp.ScopedDevice(self.device):
+            self.model = mjw.put_model(self.mj_model)
+            self.data = mjw.make_data(
+                self.mj_model, nworld=nworld, nconmax=config.nconmax, njmax=config.njmax,
+                naconmax=config.nconmax * nworld,
+            )
+            self._keys = wp.zeros((nworld, 7, self.mj_model.nu), dtype=float)
+            self._seg_end = wp.array(np.cumsum(config.schedule.segments()), dtype=int)
+            self._t = wp.zeros(1, dtype=int)
+            self._ff_gain = wp.array(
+                [kv / kp for kv, kp in zip(ARM_KV, ARM_KP, strict=True)] + [0.0], dtype=float)
+            geom_obj = np.full(self.mj_model.ngeom, -1, dtype=np.int32)
+            geom_obj[self.index.obj_geom] = np.arange(self.nobj)
+            self._geom_obj = wp.array(geom_obj, dtype=int)
+            self._touch = wp.zeros((nworld, self.nobj, 2), dtype=int)
+            self._min_dist = wp.zeros(nworld, dtype=float)
+            self._ray_pnt = wp.zeros((nworld, 9), dtype=wp.vec3)
+            self._ray_vec = wp.array(
+                np.tile(np.array([0.0, 0.0, -1.0], np.float32), (nworld, 9, 1)), dtype=wp.vec3
+            )
+            self._ray_exclude = wp.full(9, -1, dtype=int)
+            self._ray_dist = wp.zeros((nworld, 9), dtype=float)
+            self._ray_geom = wp.zeros((nworld, 9), dtype=int)
+            self._ray_normal = wp.zeros((nworld, 9), dtype=wp.vec3)
+        self._graph = None
+        self._record: torch.Tensor | None = None
+        self.qpos = wp.to_torch(self.data.qpos)
+        self.qvel = wp.to_torch(self.data.qvel)
+        self.ctrl = wp.to_torch(self.data.ctrl)
+        self.xpos = wp.to_torch(self.data.xpos)
+        self.xquat = wp.to_torch(self.data.xquat)
+        self.home = torch.tensor(HOME_QPOS, dtype=torch.float64, device=self.torch_device)
+        self.held = np.zeros((nworld, self.nobj), dtype=bool)
+        self.unstable_count = 0
+        self.physics_steps = 0
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    @property
+    def nworld(self) -> int:
+        """Number of worlds in the batch."""
+        return self.config.nworld
+
+    def object_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """Block bounding-box centres (nworld, nobj, 3) and quaternions wxyz (nworld, nobj, 4)."""
+        body = torch.as_tensor(self.index.obj_body, device=self.torch_device, dtype=torch.long)
+        return (self.xpos[:, body].double().cpu().numpy(),
+                self.xquat[:, body].double().cpu().numpy())
+
+    def tcp_position(self) -> np.ndarray:
+        """Tool centre point of every world, (nworld, 3)."""
+        return wp.to_torch(self.data.site_xpos)[:, self.index.tcp_site].double().cpu().numpy()
+
+    def sample_placements(self, nworld: int) -> np.ndarray:
+        """Random valid initial block poses as free-joint qpos, shape (nworld, nobj, 7).
+
+        Blocks lie flat inside the workspace (2 cm margin) with the documented minimum centre
+        separations; a world whose blocks don't fit after 200 tries per block is resampled whole.
+        """
+        out = np.zeros((nworld, self.nobj, 7))
+        order = np.argsort([-BLOCK_SPECS[k].min_separation for k in self.kinds], kind="stable")
+        seps = np.array([BLOCK_SPECS[k].min_separation for k in self.kinds])
+        for w in range(nworld):
+            while True:
+                xy = np.full((self.nobj, 2), np.inf)
+                ok = True
+                for i in order:
+                    half = 0.5 * self.sizes[i, :2].max() + 0.02
+                    cand = self.rng.uniform(
+                        [WORKSPACE_X[0] + half, WORKSPACE_Y[0] + half],
+                        [WORKSPACE_X[1] - half, WORKSPACE_Y[1] - half], size=(200, 2))
+                    need = np.maximum(seps[i], seps)
+                    dist = np.linalg.norm(cand[:, None, :] - xy[None], axis=-1)
+                    good = np.all((dist >= need) | ~np.isfinite(xy[:, 0]), axis=1)
+                    if not good.any():
+                        ok = False
+                        break
+                    xy[i] = cand[np.argmax(good)]
+                if ok:
+                    break
+            yaw = self.rng.uniform(0, 2 * np.pi, self.nobj) if self.config.random_yaw \
+                else np.zeros(self.nobj)
+            out[w, :, :2] = xy
+            out[w, :, 2] = self.sizes[:, 2] / 2
+            out[w, :, 3] = np.cos(yaw / 2)
+            out[w, :, 6] = np.sin(yaw / 2)
+        return out
+
+    def reset(self, mask: np.ndarray | None = None, block_qpos: np.ndarray | None = None) -> None:
+        """Reset the worlds in ``mask`` (all if None) to home with new random block placements.
+
+        Worlds outside the mask are left bit-identical. ``block_qpos`` (nreset, nobj, 7) sets the
+        block poses explicitly instead of sampling them.
+        """
+        mask = np.ones(self.nworld, bool) if mask is None else np.asarray(mask, bool)
+        if mask.shape != (self.nworld,):
+            raise ValueError(f"reset mask must have shape ({self.nworld},), got {mask.shape}")
+        nreset = int(mask.sum())
+        if nreset == 0:
+            return
+        if block_qpos is None:
+            block_qpos = self.sample_placements(nreset)
+        elif block_qpos.shape != (nreset, self.nobj, 7):
+            raise ValueError(f"block_qpos must have shape ({nreset}, {self.nobj}, 7)")
+        mjw.reset_data(self.model, self.data, reset=wp.array(mask, dtype=bool,
+                                                             device=self.device))
+        rows = torch.as_tensor(np.flatnonzero(mask), device=self.torch_device)
+        qpos = self.qpos[rows].clone()
+        qpos[:, torch.as_tensor(self.index.arm_qpos)] = self.home.float()
+        adr = self.index.obj_qpos[:, None] + np.arange(7)[None]
+        qpos[:, torch.as_tensor(adr.reshape(-1))] = torch.as_tensor(
+            block_qpos.reshape(nreset, -1), dtype=qpos.dtype, device=self.torch_device)
+        self.qpos[rows] = qpos
+        ctrl = self.ctrl[rows].clone()
+        ctrl[:, :6] = self.home.float()
+        ctrl[:, 6] = 0.0
+        self.ctrl[rows] = ctrl
+        self.held[mask] = False
+        mjw.forward(self.model, self.data)
+
+    # ------------------------------------------------------------- primitives
+    def height_at(self, xy: np.ndarray) -> np.ndarray:
+        """Highest point of the table or any block in a 2 × 2 cm window around each (x, y)."""
+        offs = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1]), -1).reshape(9, 2) * HEIGHT_WINDOW
+        pnt = np.zeros((self.nworld, 9, 3), np.float32)
+        pnt[:, :, :2] = xy[:, None, :] + offs[None]
+        pnt[:, :, 2] = 1.0
+        self._ray_pnt.assign(pnt)
+        mjw.rays(self.model, self.data, self._ray_pnt, self._ray_vec, _GEOMGROUP_SCENE, True,
+                 self._ray_exclude, self._ray_dist, self._ray_geom, self._ray_normal)
+        d = self._ray_dist.numpy()
+        height = np.where(d >= 0, 1.0 - d, 0.0)
+        return height.max(axis=1)
+
+    def _held_bottom_offset(self, held_obj: np.ndarray) -> np.ndarray:
+        """TCP height above the lowest point of the held block, per world (0 when empty)."""
+        pos, quat = self.object_poses()
+        tcp = self.tcp_position()
+        out = np.zeros(self.nworld)
+        w = np.flatnonzero(held_obj >= 0)
+        if len(w) == 0:
+            return out
+        o = held_obj[w]
+        corners = np.stack(np.meshgrid([-1, 1], [-1, 1], [-1, 1]), -1).reshape(8, 3)
+        local = corners[None] * self.sizes[o][:, None, :] / 2
+        rot = _quat_to_mat(quat[w, o])
+        lowest = pos[w, o, 2] + np.einsum("nij,nkj->nki", rot, local)[..., 2].min(axis=1)
+        out[w] = tcp[w, 2] - lowest
+        return out
+
+    def step(self, xy: np.ndarray, active: np.ndarray | None = None) -> StepResult:
+        """Execute one pick or place primitive in every world.
+
+        ``xy`` (nworld, 2) workspace coordinates; worlds where ``active`` is False (or whose
+        target is unreachable) keep the arm at home for the duration of the primitive.
+        """
+        xy = np.asarray(xy, dtype=np.float64)
+        if xy.shape != (self.nworld, 2):
+            raise ValueError(f"xy must have shape ({self.nworld}, 2), got {xy.shape}")
+        if not np.isfinite(xy).all():
+            raise ValueError("xy contains NaN or inf")
+        active = np.ones(self.nworld, bool) if active is None else np.asarray(active, bool)
+        was_place = self.held.any(axis=1)
+        held_obj = np.where(was_place, self.held.argmax(axis=1), -1)
+
+        surface = self.height_at(xy)
+        grasp_z = np.maximum(surface - PICK_DEPTH, MIN_TCP_Z)
+        place_z = surface + self._held_bottom_offset(held_obj) + PLACE_CLEARANCE
+        target_z = np.where(was_place, place_z, grasp_z)
+        tcp = np.concatenate([
+            np.c_[xy, target_z + PRE_HEIGHT], np.c_[xy, target_z]], axis=0)
+        q_all, ok_all = ik.ik_top_down(
+            torch.as_tensor(tcp, device=self.torch_device), 0.0, self.home, TOOL_OFFSET)
+        q_pre, q_tgt = q_all[: self.nworld], q_all[self.nworld:]
+        ok = (ok_all[: self.nworld] & ok_all[self.nworld:]).cpu().numpy() & active
+        ik_failed = active & ~ok
+        okt = torch.as_tensor(ok, device=self.torch_device)[:, None]
+        q_pre = torch.where(okt, q_pre, self.home)
+        q_tgt = torch.where(okt, q_tgt, self.home)
+
+        grip_now = self.ctrl[:, 6].double()
+        place_t = torch.as_tensor(was_place, device=self.torch_device)
+        okv = okt[:, 0]
+        g_start = torch.where(place_t, grip_now, torch.full_like(grip_now, GRIPPER_OPEN))
+        g_end = torch.where(place_t, torch.full_like(grip_now, GRIPPER_RELEASE),
+                            torch.full_like(grip_now, FINGER_STROKE))
+        g_start = torch.where(okv, g_start, grip_now)
+        g_end = torch.where(okv, g_end, grip_now)
+        home = self.home.expand(self.nworld, 6)
+        arm = torch.stack([home, q_pre, q_tgt, q_tgt, q_pre, home, home], dim=1)
+        grip = torch.stack([grip_now, g_start, g_start, g_end, g_end, g_end, g_end], dim=1)
+        keys = torch.cat([arm, grip[..., None]], dim=-1).float()
+        wp.copy(self._keys, wp.from_torch(keys.contiguous()))
+
+        self._run_schedule()
+        mjw.forward(self.model, self.data)
+        self.held, unstable = self._inspect()
+        self.physics_steps += self.config.schedule.total
+        if unstable.any():
+            self.unstable_count += int(unstable.sum())
+        return StepResult(was_place=was_place, ik_failed=ik_failed, held=self.held.copy(),
+                          unstable=unstable)
+
+    def _physics_loop(self) -> None:
+        for _ in range(self.config.schedule.total):
+            wp.launch(_set_ctrl, dim=(self.nworld, self.mj_model.nu),
+                      inputs=[self._keys, self._seg_end, self._t, self._ff_gain,
+                              self.mj_model.opt.timestep], outputs=[self.data.ctrl])
+            mjw.step(self.model, self.data)
+            if self._record is not None:
+                self._record_step()
+            wp.launch(_tick, dim=1, inputs=[self._t])
+
+    def _run_schedule(self) -> None:
+        self._t.zero_()
+        if self.device.is_cuda and self._record is None:
+            if self._graph is None:
+                with wp.ScopedCapture(device=self.device) as capture:
+                    self._physics_loop()
+                self._graph = capture.graph
+                self._t.zero_()
+            wp.capture_launch(self._graph)
+        else:
+            self._physics_loop()
+        wp.synchronize_device(self.device)
+
+    def _inspect(self) -> tuple[np.ndarray, np.ndarray]:
+        self._touch.zero_()
+        self._min_dist.fill_(1.0)
+        wp.launch(_finger_touch, dim=self.data.naconmax,
+                  inputs=[self.data.nacon, self.data.contact.geom, self.data.contact.dist,
+                          self.data.contact.worldid, self._geom_obj,
+                          self.index.pad_geoms[0], self.index.pad_geoms[1]],
+                  outputs=[self._touch, self._min_dist], device=self.device)
+        touch = self._touch.numpy()
+        held = (touch[..., 0] == 1) & (touch[..., 1] == 1)
+        qpos = self.qpos.cpu().numpy()
+        qvel = self.qvel.cpu().numpy()
+        overflow = self.data.overflow.numpy() if hasattr(self.data, "overflow") \
+            else np.zeros(self.nworld, int)
+        pos, _ = self.object_poses()
+        unstable = (
+            ~np.isfinite(qpos).all(axis=1)
+            | ~np.isfinite(qvel).all(axis=1)
+            | (np.abs(qvel) > MAX_QVEL).any(axis=1)
+            | (self._min_dist.numpy() < -MAX_PENETRATION)
+            | (overflow != 0)
+            | (pos[..., 2] < -0.05).any(axis=1)
+        )
+        return held, unstable
+
+    # -------------------------------------------------------------- recording
+    def start_recording(self) -> None:
+        """Record qpos of every world at every physics step until :meth:`stop_recording`."""
+        self._record_buf: list[torch.Tensor] = []
+        self._record = torch.empty(0)
+
+    def _record_step(self) -> None:
+        self._record_buf.append(self.qpos.clone())
+
+    def stop_recording(self) -> np.ndarray:
+        """Recorded qpos, shape (steps, nworld, nq) float64."""
+        buf = self._record_buf
+        self._record = None
+        self._record_buf = []
+        if not buf:
+            return np.zeros((0, self.nworld, self.mj_model.nq))
+        return torch.stack(buf).double().cpu().numpy()
+
+    def world_qpos(self) -> np.ndarray:
+        """Current qpos of all worlds, (nworld, nq)."""
+        return self.qpos.double().cpu().numpy()
+
+    def export_model_xml(self) -> str:
+        """The compiled scene as MJCF, loadable by any MuJoCo to replay recorded qpos."""
+        from sim.scene import build_spec
+
+        spec = build_spec(self.scene_config)
+        spec.compile()
+        return spec.to_xml()
+
+
+def _quat_to_mat(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], axis=-1).reshape(*q.shape[:-1], 3, 3)
+
+
+def mujoco_data_for_world(env: BatchedEnv, world: int) -> mujoco.MjData:
+    """A MuJoCo C ``MjData`` holding one world's current state (for rendering and checks)."""
+    d = mujoco.MjData(env.mj_model)
+    d.qpos[:] = env.world_qpos()[world]
+    d.ctrl[:] = env.ctrl[world].double().cpu().numpy()
+    mujoco.mj_forward(env.mj_model, d)
+    return d
+
+
+__all__ = ["BatchedEnv", "EnvConfig", "Schedule", "StepResult", "default_config",
+           "mujoco_data_for_world"]

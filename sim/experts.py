@@ -1,0 +1,435 @@
+"""State-based policies for the batched pick-and-place simulator.
+
+Every policy is built as ``Policy(task, kinds, nworld, rng)`` and offers ``reset(mask)`` and
+``act(pos, quat, held) -> (nworld, 2)`` actions, one workspace (x, y) per world: with the hand
+empty the arm picks whatever is highest at (x, y); holding, it places the held object so that its
+centre lands at (x, y + dy) on top of whatever is highest there, where dy is the held object's y
+offset from the pick point.
+
+* :class:`OptimalExpert` builds the task's structure, closed loop (see its docstring).
+* :class:`CubesDataPolicy` is the paper's Cubes data-collection policy (Appendix "Expert
+  Policies"): with 70 % pick a random uncovered cube (hand empty) or place on top of a random
+  other cube (holding), otherwise a uniformly random workspace coordinate; N(0, 1 cm) noise on
+  every action, clipped to the workspace.
+* :class:`ShapesDataPolicy`: with 80 % the task's :class:`OptimalExpert` action (standing in for
+  the paper's trained SDQfD agents), otherwise a pick of a random object (50 %) or of a random
+  location, or a place at a random location.
+* :class:`RandomPolicy`: uniform in the workspace.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from sim.blocks import WORKSPACE_X, WORKSPACE_Y
+from sim.tasks import Task, half_sizes, upright, world_half_extents
+
+WS_LO = np.array([WORKSPACE_X[0], WORKSPACE_Y[0]])
+WS_HI = np.array([WORKSPACE_X[1], WORKSPACE_Y[1]])
+
+SITE_MARGIN = 0.02
+"""A planned structure's footprint stays this far inside the workspace."""
+CLEAR_XY = np.array([0.015, 0.005])
+"""Minimum gap (x, y) between a planned block and any foreign object: room for a finger along x;
+blocks adjacent along y may nearly touch."""
+AWAY_CLEAR = 0.02
+"""Gap kept around an object put down out of the way, and around the structure's footprint."""
+IN_PLACE_XY = 0.01
+"""A planned block within this distance of its target counts as in place (while building)."""
+PLAN_MATCH_XY = 0.003
+"""When choosing a site, an object counts as already in place only this close to its target."""
+IN_PLACE_Z = 0.01
+GRID_STEP = 0.01
+TABLE_GAP = 0.005
+CONTACT_GAP = 0.005
+
+
+class Policy(Protocol):
+    """Constructor ``(task, kinds, nworld, rng)``; state-based, one (x, y) action per world."""
+
+    def reset(self, mask: np.ndarray | None = None) -> None: ...
+
+    def act(self, pos: np.ndarray, quat: np.ndarray, held: np.ndarray) -> np.ndarray: ...
+
+
+def _mask(mask, nworld: int) -> np.ndarray:
+    if mask is None:
+        return np.ones(nworld, dtype=bool)
+    return np.asarray(mask, dtype=bool).reshape(nworld)
+
+
+def _uniform(rng: np.random.Generator, n: int) -> np.ndarray:
+    return rng.uniform(WS_LO, WS_HI, size=(n, 2))
+
+
+def _covered(pos: np.ndarray, he: np.ndarray, held: np.ndarray) -> np.ndarray:
+    """(N,) bool for one world: some other, non-held object rests on the object."""
+    d = pos[:, None, :] - pos[None, :, :]  # m - n
+    gap = (pos[:, None, 2] - he[:, None, 2]) - (pos[None, :, 2] + he[None, :, 2])
+    overlap = np.all(np.abs(d[..., :2]) < he[:, None, :2] + he[None, :, :2], axis=-1)
+    on = overlap & (np.abs(gap) <= CONTACT_GAP) & (d[..., 2] > 0) & ~held[:, None]
+    np.fill_diagonal(on, False)
+    return on.any(axis=0)
+
+
+@dataclass
+class _Plan:
+    site: np.ndarray
+    flip: np.ndarray
+    targets: np.ndarray  # (P, 3)
+    slots: np.ndarray  # (P,) object slot of each part
+    placed: np.ndarray = field(default=None)  # (P,) bool: was in place at some step
+
+    def __post_init__(self):
+        if self.placed is None:
+            self.placed = np.zeros(len(self.slots), dtype=bool)
+
+
+class OptimalExpert:
+    """Builds the task's structure from any state, closed loop.
+
+    Per world it keeps a plan: a site, a mirror ``flip`` of the task layout and an object slot
+    for every part (build order = ``task.build_order``). Plans are chosen from the current state:
+    candidate sites are those that put a bottom-level part onto an upright, uncovered object of
+    the right kind lying on the table (an *anchor*) plus a 1 cm grid of free sites, each under the
+    four mirror images of the layout; a site is valid if its footprint is at least
+    ``SITE_MARGIN`` inside the workspace and no other object is within ``CLEAR_XY`` of a planned
+    block. The valid site with the most parts already in place wins (ties broken by ``rng``); if
+    no site is free, the one with the fewest blocking objects, which are then cleared away.
+
+    Each step: if a part that was in place has moved (toppled or taken), re-plan; if the hand
+    holds the next part's object and its target is clear, place it there; if it holds anything
+    else, put it down at a free spot away from the site; with the hand empty, pick whatever
+    occupies the next target, else the next part's object. Once every part is in place it picks
+    at an empty spot (a no-op).
+    """
+
+    def __init__(self, task: Task, kinds, nworld: int, rng: np.random.Generator):
+        self.task = task
+        self.kinds = tuple(kinds)
+        self.nworld = int(nworld)
+        self.rng = rng
+        self.nobj = len(self.kinds)
+        self._kind = np.array([int(k) for k in self.kinds])
+        self._part_kind = np.array([int(k) for k in task.kinds])
+        self._part_half = half_sizes(task.kinds)
+        self._obj_half = half_sizes(self.kinds)
+        self._order = np.array(task.build_order, dtype=np.int64)
+        self._ground = np.array([p.level == 0 for p in task.parts])
+        flips = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]], dtype=np.float64)
+        self._flips = flips
+        gx = np.arange(WS_LO[0], WS_HI[0] + 1e-9, GRID_STEP)
+        gy = np.arange(WS_LO[1], WS_HI[1] + 1e-9, GRID_STEP)
+        self._grid = np.stack(np.meshgrid(gx, gy, indexing="ij"), -1).reshape(-1, 2)
+        self.plans: list[_Plan | None] = [None] * self.nworld
+        self._prev_pos = np.zeros((self.nworld, self.nobj, 3))
+        self._prev_held = np.zeros((self.nworld, self.nobj), dtype=bool)
+        self._prev_action = np.zeros((self.nworld, 2))
+        self._has_prev = np.zeros(self.nworld, dtype=bool)
+        self._dy = np.zeros(self.nworld)
+
+    # ---------------------------------------------------------------------------------------
+    def reset(self, mask: np.ndarray | None = None) -> None:
+        m = _mask(mask, self.nworld)
+        for w in np.flatnonzero(m):
+            self.plans[w] = None
+        self._has_prev[m] = False
+        self._dy[m] = 0.0
+
+    def record_actions(self, actions: np.ndarray) -> None:
+        """Tell the expert which actions were executed (when a wrapper overrides some)."""
+        self._prev_action = np.array(actions, dtype=np.float64).reshape(self.nworld, 2)
+
+    def act(self, pos: np.ndarray, quat: np.ndarray, held: np.ndarray) -> np.ndarray:
+        pos = np.asarray(pos, dtype=np.float64)
+        held = np.asarray(held, dtype=bool)
+        he = world_half_extents(self.kinds, quat)
+        up = upright(self.kinds, quat)
+        self._update_dy(pos, held)
+        out = np.empty((self.nworld, 2))
+        for w in range(self.nworld):
+            out[w] = self._act_one(w, pos[w], he[w], up[w], held[w])
+        out = np.clip(out, WS_LO, WS_HI)
+        self._prev_pos = pos.copy()
+        self._prev_held = held.copy()
+        self._prev_action = out.copy()
+        self._has_prev[:] = True
+        return out
+
+    # ---------------------------------------------------------------------------------------
+    def _update_dy(self, pos, held):
+        now = held.any(axis=1)
+        picked = self._has_prev & ~self._prev_held.any(axis=1) & now
+        for w in np.flatnonzero(picked):
+            k = int(np.flatnonzero(held[w])[0])
+            self._dy[w] = self._prev_pos[w, k, 1] - self._prev_action[w, 1]
+        fresh = now & ~self._has_prev
+        self._dy[fresh] = 0.0
+        self._dy[~now] = 0.0
+
+    def _blockers(self, targets, pos, he, exclude):
+        """(C, P, N) bool: object n intrudes into part p's (expanded) target volume."""
+        t = targets[..., None, :]  # (C, P, 1, 3)
+        half = self._part_half.copy()
+        half[:, :2] += CLEAR_XY
+        h = half[None, :, None, :]
+        o = pos[None, None, :, :]
+        oh = he[None, None, :, :]
+        xy = np.all(np.abs(t[..., :2] - o[..., :2]) < h[..., :2] + oh[..., :2], axis=-1)
+        part_bottom = t[..., 2] - h[..., 2]
+        part_top = t[..., 2] + h[..., 2]
+        z = (o[..., 2] + oh[..., 2] > part_bottom + 0.003) & (o[..., 2] - oh[..., 2] < part_top)
+        return xy & z & ~exclude
+
+    def _match(self, targets, pos, up, held, tol=IN_PLACE_XY):
+        """(C, P, N) bool: object n sits in place as part p."""
+        d = targets[..., None, :] - pos[None, None, :, :]
+        ok = (np.linalg.norm(d[..., :2], axis=-1) <= tol) & (np.abs(d[..., 2]) <= IN_PLACE_Z)
+        kind = self._part_kind[:, None] == self._kind[None, :]
+        return ok & kind[None] & (up & ~held)[None, None, :]
+
+    def _plan(self, w, pos, he, up, held) -> _Plan:
+        task = self.task
+        off = np.array([p.offset for p in task.parts])  # (P, 3)
+        covered = _covered(pos, he, held)
+        on_table = np.abs(pos[:, 2] - he[:, 2]) <= TABLE_GAP
+        sites, flips = [], []
+        anchor_ok = up & ~held & on_table & ~covered
+        for p in np.flatnonzero(self._ground):
+            for n in np.flatnonzero(anchor_ok & (self._kind == self._part_kind[p])):
+                for f in self._flips:
+                    sites.append(pos[n, :2] - f * off[p, :2])
+                    flips.append(f)
+        grid = self._grid
+        sites = np.concatenate([np.array(sites).reshape(-1, 2),
+                                np.repeat(grid, len(self._flips), axis=0)])
+        flips = np.concatenate([np.array(flips).reshape(-1, 2),
+                                np.tile(self._flips, (len(grid), 1))])
+        targets = np.empty((len(sites), task.nparts, 3))
+        targets[..., :2] = sites[:, None, :] + flips[:, None, :] * off[None, :, :2]
+        targets[..., 2] = off[None, :, 2]
+        lo = targets[..., :2] - self._part_half[None, :, :2]
+        hi = targets[..., :2] + self._part_half[None, :, :2]
+        inside = np.all(lo >= WS_LO + SITE_MARGIN, axis=(1, 2)) & np.all(
+            hi <= WS_HI - SITE_MARGIN, axis=(1, 2))
+        sites, flips, targets = sites[inside], flips[inside], targets[inside]
+        match = self._match(targets, pos, up, held, PLAN_MATCH_XY)  # (C, P, N)
+        in_place_obj = match.any(axis=1)  # (C, N)
+        n_in_place = match.any(axis=2).sum(axis=1)
+        block = self._blockers(targets, pos, he, (in_place_obj | held[None])[:, None, :])
+        n_block = block.any(axis=1).sum(axis=1)
+        score = n_in_place - 100 * n_block
+        best = np.flatnonzero(score == score.max())
+        c = int(self.rng.choice(best))
+        tgt = targets[c]
+        slots = -np.ones(task.nparts, dtype=np.int64)
+        used = np.zeros(self.nobj, dtype=bool)
+        for p in range(task.nparts):
+            hit = np.flatnonzero(match[c, p])
+            if hit.size:
+                slots[p] = hit[0]
+                used[hit[0]] = True
+        for p in self._order:
+            if slots[p] >= 0:
+                continue
+            cand = np.flatnonzero(~used & (self._kind == self._part_kind[p]))
+            cost = (np.linalg.norm(pos[cand, :2] - tgt[p, :2], axis=-1)
+                    + 1.0 * covered[cand] + 1.0 * ~up[cand] - 10.0 * held[cand])
+            n = int(cand[np.argmin(cost)])
+            slots[p] = n
+            used[n] = True
+        return _Plan(sites[c], flips[c], tgt, slots)
+
+    def _in_place(self, plan, pos, up, held):
+        match = self._match(plan.targets[None], pos, up, held)[0]  # (P, N)
+        return match[np.arange(len(plan.slots)), plan.slots]
+
+    def _occupants(self, plan, p, pos, he, held, in_place):
+        excl = held.copy()
+        excl[plan.slots[in_place]] = True
+        return np.flatnonzero(self._blockers(plan.targets[None, p:p + 1], pos, he,
+                                             excl[None, None, :])[0, 0])
+
+    def _free_spot(self, w, obj_half, pos, he, held, plan, exclude=-1):
+        """A spot for an object of half size ``obj_half`` away from objects and the site."""
+        lo = WS_LO + SITE_MARGIN + obj_half[:2]
+        hi = WS_HI - SITE_MARGIN - obj_half[:2]
+        g = self._grid
+        g = g[np.all((g >= lo) & (g <= hi), axis=1)]
+        others = ~held
+        if exclude >= 0:
+            others[exclude] = False
+        o, oh = pos[others, :2], he[others, :2]
+        gap = np.abs(g[:, None, :] - o[None]) - (obj_half[None, None, :2] + oh[None])
+        clear_obj = gap.max(axis=-1).min(axis=-1, initial=1.0)  # Chebyshev gap to the nearest
+        if plan is not None:
+            t, th = plan.targets[:, :2], self._part_half[:, :2]
+            gp = np.abs(g[:, None, :] - t[None]) - (obj_half[None, None, :2] + th[None])
+            clear_site = gp.max(axis=-1).min(axis=-1)
+        else:
+            clear_site = np.full(len(g), 1.0)
+        free = (clear_obj >= AWAY_CLEAR) & (clear_site >= AWAY_CLEAR)
+        if free.any():
+            cand = np.flatnonzero(free)
+            return g[int(self.rng.choice(cand))]
+        return g[int(np.argmax(np.minimum(clear_obj, clear_site)))]
+
+    def _place_xy(self, plan, p, pos, he, in_place):
+        """Target of part p, pushed clear of placed neighbours on its level that overlap it."""
+        t = plan.targets[p].copy()
+        half = self._part_half[p]
+        for q in np.flatnonzero(in_place):
+            n = plan.slots[q]
+            if abs(pos[n, 2] - t[2]) > IN_PLACE_Z:
+                continue
+            d = t[:2] - pos[n, :2]
+            need = half[:2] + he[n, :2] + 0.001 - np.abs(d)
+            if np.all(need > 0):  # overlapping: push along the axis needing the least
+                ax = int(np.argmin(need))
+                t[ax] += np.copysign(need[ax], d[ax] if d[ax] != 0 else 1.0)
+        return t[:2]
+
+    def _act_one(self, w, pos, he, up, held) -> np.ndarray:
+        plan = self.plans[w]
+        if plan is None:
+            plan = self._plan(w, pos, he, up, held)
+        in_place = self._in_place(plan, pos, up, held)
+        if np.any(plan.placed & ~in_place):
+            plan = self._plan(w, pos, he, up, held)
+            in_place = self._in_place(plan, pos, up, held)
+        plan.placed |= in_place
+        self.plans[w] = plan
+        todo = [int(p) for p in self._order if not in_place[p]]
+        nxt = todo[0] if todo else None
+        hand = np.flatnonzero(held)
+        dy = np.array([0.0, self._dy[w]])
+        if hand.size:
+            k = int(hand[0])
+            if nxt is not None and plan.slots[nxt] == k:
+                if self._occupants(plan, nxt, pos, he, held, in_place).size == 0:
+                    return self._place_xy(plan, nxt, pos, he, in_place) - dy
+            return self._free_spot(w, self._obj_half[k], pos, he, held, plan, exclude=k) - dy
+        if nxt is None:
+            return self._free_spot(w, np.full(3, 0.015), pos, he, held, plan)
+        occ = self._occupants(plan, nxt, pos, he, held, in_place)
+        if occ.size:
+            top = occ[np.argmax(pos[occ, 2] + he[occ, 2])]
+            return pos[top, :2].copy()
+        return pos[plan.slots[nxt], :2].copy()
+
+
+class CubesDataPolicy:
+    """The paper's Cubes data policy (see the module docstring).
+
+    After each ``act``, ``last_mode`` (W,) holds 0 for a random coordinate, 1 for a pick of an
+    uncovered cube, 2 for a place on a cube, and ``last_target`` (W,) the targeted slot or -1.
+    """
+
+    MODE_RANDOM, MODE_PICK, MODE_PLACE = 0, 1, 2
+
+    def __init__(self, task: Task | None, kinds, nworld: int, rng: np.random.Generator,
+                 p_structured: float = 0.7, noise_std: float = 0.01):
+        self.task = task
+        self.kinds = tuple(kinds)
+        self.nworld = int(nworld)
+        self.rng = rng
+        self.p_structured = p_structured
+        self.noise_std = noise_std
+        self.last_mode = np.zeros(self.nworld, dtype=np.int64)
+        self.last_target = -np.ones(self.nworld, dtype=np.int64)
+
+    def reset(self, mask: np.ndarray | None = None) -> None:
+        pass
+
+    def act(self, pos: np.ndarray, quat: np.ndarray, held: np.ndarray) -> np.ndarray:
+        pos = np.asarray(pos, dtype=np.float64)
+        held = np.asarray(held, dtype=bool)
+        he = world_half_extents(self.kinds, quat)
+        structured = self.rng.random(self.nworld) < self.p_structured
+        out = _uniform(self.rng, self.nworld)
+        self.last_mode[:] = self.MODE_RANDOM
+        self.last_target[:] = -1
+        for w in np.flatnonzero(structured):
+            if held[w].any():
+                cand = np.flatnonzero(~held[w])
+                mode = self.MODE_PLACE
+            else:
+                cand = np.flatnonzero(~_covered(pos[w], he[w], held[w]))
+                mode = self.MODE_PICK
+            if cand.size == 0:
+                continue
+            n = int(self.rng.choice(cand))
+            out[w] = pos[w, n, :2]
+            self.last_mode[w] = mode
+            self.last_target[w] = n
+        out = out + self.rng.normal(0.0, self.noise_std, size=out.shape)
+        return np.clip(out, WS_LO, WS_HI)
+
+
+class ShapesDataPolicy:
+    """Shapes data policy: the task's optimal expert with 80 %, random actions otherwise."""
+
+    def __init__(self, task: Task, kinds, nworld: int, rng: np.random.Generator,
+                 p_expert: float = 0.8, p_pick_object: float = 0.5):
+        self.task = task
+        self.kinds = tuple(kinds)
+        self.nworld = int(nworld)
+        self.rng = rng
+        self.p_expert = p_expert
+        self.p_pick_object = p_pick_object
+        self.expert = OptimalExpert(task, kinds, nworld, rng)
+
+    def reset(self, mask: np.ndarray | None = None) -> None:
+        self.expert.reset(mask)
+
+    def act(self, pos: np.ndarray, quat: np.ndarray, held: np.ndarray) -> np.ndarray:
+        pos = np.asarray(pos, dtype=np.float64)
+        held = np.asarray(held, dtype=bool)
+        out = self.expert.act(pos, quat, held)
+        noisy = self.rng.random(self.nworld) >= self.p_expert
+        pick_obj = self.rng.random(self.nworld) < self.p_pick_object
+        rand = _uniform(self.rng, self.nworld)
+        for w in np.flatnonzero(noisy):
+            if not held[w].any() and pick_obj[w]:
+                n = int(self.rng.integers(len(self.kinds)))
+                out[w] = pos[w, n, :2]
+            else:
+                out[w] = rand[w]
+        out = np.clip(out, WS_LO, WS_HI)
+        self.expert.record_actions(out)
+        return out
+
+
+class RandomPolicy:
+    """Uniformly random workspace coordinates."""
+
+    def __init__(self, task: Task | None, kinds, nworld: int, rng: np.random.Generator):
+        self.task = task
+        self.kinds = tuple(kinds)
+        self.nworld = int(nworld)
+        self.rng = rng
+
+    def reset(self, mask: np.ndarray | None = None) -> None:
+        pass
+
+    def act(self, pos: np.ndarray, quat: np.ndarray, held: np.ndarray) -> np.ndarray:
+        return _uniform(self.rng, self.nworld)
+
+
+POLICIES = ("optimal", "data", "random")
+
+
+def make_policy(name: str, task: Task, kinds, nworld: int, rng: np.random.Generator) -> Policy:
+    """Build a policy by name: 'optimal', 'data' (Cubes or Shapes flavour by ``task.env``), 'random'."""
+    if name == "optimal":
+        return OptimalExpert(task, kinds, nworld, rng)
+    if name == "data":
+        if task.env == "cubes":
+            return CubesDataPolicy(task, kinds, nworld, rng)
+        return ShapesDataPolicy(task, kinds, nworld, rng)
+    if name == "random":
+        return RandomPolicy(task, kinds, nworld, rng)
+    raise ValueError(f"unknown policy {name!r}; valid: {', '.join(POLICIES)}")

@@ -1,0 +1,60 @@
+"""Batch rendering of every world's cameras with MJWarp's ray-traced renderer.
+
+The same code runs on Warp's ``cpu`` device and on CUDA. :class:`BatchRenderer` renders the two
+side cameras (and optionally the two hand cameras) of all worlds in one call and returns uint8
+RGB images and per-pixel geom ids on the env's device as torch tensors.
+"""
+
+from __future__ import annotations
+
+import mujoco_warp as mjw
+import numpy as np
+import torch
+import warp as wp
+
+from sim.env import BatchedEnv
+
+
+class BatchRenderer:
+    """Renders the cameras named by ``camera_ids`` for all worlds of ``env``."""
+
+    def __init__(self, env: BatchedEnv, hand_cameras: bool = False, segmentation: bool = True):
+        self.env = env
+        ids = list(env.index.camera_ids) + (list(env.index.hand_camera_ids) if hand_cameras else [])
+        self.camera_ids = ids
+        size = env.scene_config.image_size
+        self.size = size
+        with wp.ScopedDevice(env.device):
+            self.context = mjw.create_render_context(
+                env.mj_model, nworld=env.nworld, cam_res=(size, size), render_rgb=True,
+                render_depth=False, render_seg=segmentation, cam_active=ids,
+                enabled_geom_groups=[0, 1], background_color=(0.55, 0.65, 0.8, 1.0),
+            )
+            self._rgb = wp.zeros((env.nworld, size, size), dtype=wp.vec3)
+            self._seg = wp.zeros((env.nworld, size, size), dtype=wp.vec2i)
+        self.segmentation = segmentation
+
+    def render(self) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """RGB (nworld, ncam, H, W, 3) uint8 and geom ids (nworld, ncam, H, W) int32 (-1: none)."""
+        env = self.env
+        mjw.refit_bvh(env.model, env.data, self.context)
+        mjw.render(env.model, env.data, self.context)
+        rgbs, segs = [], []
+        for k in range(len(self.camera_ids)):
+            mjw.get_rgb(self.context, k, self._rgb)
+            rgbs.append((wp.to_torch(self._rgb).clamp(0, 1) * 255).round().to(torch.uint8))
+            if self.segmentation:
+                mjw.get_segmentation(self.context, k, self._seg)
+                segs.append(wp.to_torch(self._seg)[..., 0].clone())
+        rgb = torch.stack(rgbs, dim=1)
+        seg = torch.stack(segs, dim=1) if self.segmentation else None
+        return rgb, seg
+
+
+def tile_views(rgb: np.ndarray) -> np.ndarray:
+    """Place a world's camera images (ncam, H, W, 3) side by side with a 2 px white gap."""
+    ncam, h, w, _ = rgb.shape
+    out = np.full((h, ncam * w + 2 * (ncam - 1), 3), 255, np.uint8)
+    for k in range(ncam):
+        out[:, k * (w + 2): k * (w + 2) + w] = rgb[k]
+    return out

@@ -100,6 +100,11 @@ class OptimalExpert:
     block. The valid site with the most parts already in place wins (ties broken by ``rng``); if
     no site is free, the one with the fewest blocking objects, which are then cleared away.
 
+    While building, a part's target follows the actual positions of its (placed) supports and is
+    pushed clear of placed neighbours that would overlap it; a part is in place within
+    ``IN_PLACE_XY`` / ``IN_PLACE_Z`` of that target and upright. Place actions subtract the held
+    object's y offset from its pick point (measured from the previous state and action).
+
     Each step: if a part that was in place has moved (toppled or taken), re-plan; if the hand
     holds the next part's object and its target is clear, place it there; if it holds anything
     else, put it down at a free spot away from the site; with the hand empty, pick whatever
@@ -204,17 +209,20 @@ class OptimalExpert:
                     sites.append(pos[n, :2] - f * off[p, :2])
                     flips.append(f)
         grid = self._grid
-        sites = np.concatenate([np.array(sites).reshape(-1, 2),
-                                np.repeat(grid, len(self._flips), axis=0)])
-        flips = np.concatenate([np.array(flips).reshape(-1, 2),
-                                np.tile(self._flips, (len(grid), 1))])
+        sites = np.concatenate(
+            [np.array(sites).reshape(-1, 2), np.repeat(grid, len(self._flips), axis=0)]
+        )
+        flips = np.concatenate(
+            [np.array(flips).reshape(-1, 2), np.tile(self._flips, (len(grid), 1))]
+        )
         targets = np.empty((len(sites), task.nparts, 3))
         targets[..., :2] = sites[:, None, :] + flips[:, None, :] * off[None, :, :2]
         targets[..., 2] = off[None, :, 2]
         lo = targets[..., :2] - self._part_half[None, :, :2]
         hi = targets[..., :2] + self._part_half[None, :, :2]
         inside = np.all(lo >= WS_LO + SITE_MARGIN, axis=(1, 2)) & np.all(
-            hi <= WS_HI - SITE_MARGIN, axis=(1, 2))
+            hi <= WS_HI - SITE_MARGIN, axis=(1, 2)
+        )
         sites, flips, targets = sites[inside], flips[inside], targets[inside]
         match = self._match(targets, pos, up, held, PLAN_MATCH_XY)  # (C, P, N)
         in_place_obj = match.any(axis=1)  # (C, N)
@@ -236,22 +244,60 @@ class OptimalExpert:
             if slots[p] >= 0:
                 continue
             cand = np.flatnonzero(~used & (self._kind == self._part_kind[p]))
-            cost = (np.linalg.norm(pos[cand, :2] - tgt[p, :2], axis=-1)
-                    + 1.0 * covered[cand] + 1.0 * ~up[cand] - 10.0 * held[cand])
+            cost = (
+                np.linalg.norm(pos[cand, :2] - tgt[p, :2], axis=-1)
+                + 1.0 * covered[cand]
+                + 1.0 * ~up[cand]
+                - 10.0 * held[cand]
+            )
             n = int(cand[np.argmin(cost)])
             slots[p] = n
             used[n] = True
         return _Plan(sites[c], flips[c], tgt, slots)
 
-    def _in_place(self, plan, pos, up, held):
-        match = self._match(plan.targets[None], pos, up, held)[0]  # (P, N)
-        return match[np.arange(len(plan.slots)), plan.slots]
+    def _track(self, plan, pos, he, up, held):
+        """Adjusted targets (P, 3) and in-place flags (P,), part by part in build order.
 
-    def _occupants(self, plan, p, pos, he, held, in_place):
+        A part's target follows the actual positions of its supports (once they are in place),
+        and is pushed clear of placed neighbours on its own level that would overlap it.
+        """
+        targets = plan.targets.copy()
+        in_place = np.zeros(len(plan.slots), dtype=bool)
+        parts = self.task.parts
+        done: list[int] = []
+        for p in self._order:
+            t = targets[p]
+            sup = list(parts[p].support)
+            if sup and in_place[sup].all():
+                shift = pos[plan.slots[sup], :2] - targets[sup, :2]
+                t[:2] += shift.mean(axis=0)
+            half = self._part_half[p]
+            for q in done:
+                n = plan.slots[q]
+                if abs(pos[n, 2] - t[2]) > IN_PLACE_Z:
+                    continue
+                d = t[:2] - pos[n, :2]
+                need = half[:2] + he[n, :2] + 0.001 - np.abs(d)
+                if np.all(need > 0):  # overlapping: push along the axis needing the least
+                    ax = int(np.argmin(need))
+                    t[ax] += np.copysign(need[ax], d[ax] if d[ax] != 0 else 1.0)
+            n = plan.slots[p]
+            in_place[p] = bool(
+                up[n]
+                and not held[n]
+                and np.linalg.norm(pos[n, :2] - t[:2]) <= IN_PLACE_XY
+                and abs(pos[n, 2] - t[2]) <= IN_PLACE_Z
+            )
+            if in_place[p]:
+                done.append(int(p))
+        return targets, in_place
+
+    def _occupants(self, plan, targets, p, pos, he, held, in_place):
         excl = held.copy()
         excl[plan.slots[in_place]] = True
-        return np.flatnonzero(self._blockers(plan.targets[None, p:p + 1], pos, he,
-                                             excl[None, None, :])[0, 0])
+        return np.flatnonzero(
+            self._blockers(targets[None, p : p + 1], pos, he, excl[None, None, :])[0, 0]
+        )
 
     def _free_spot(self, w, obj_half, pos, he, held, plan, exclude=-1):
         """A spot for an object of half size ``obj_half`` away from objects and the site."""
@@ -277,29 +323,14 @@ class OptimalExpert:
             return g[int(self.rng.choice(cand))]
         return g[int(np.argmax(np.minimum(clear_obj, clear_site)))]
 
-    def _place_xy(self, plan, p, pos, he, in_place):
-        """Target of part p, pushed clear of placed neighbours on its level that overlap it."""
-        t = plan.targets[p].copy()
-        half = self._part_half[p]
-        for q in np.flatnonzero(in_place):
-            n = plan.slots[q]
-            if abs(pos[n, 2] - t[2]) > IN_PLACE_Z:
-                continue
-            d = t[:2] - pos[n, :2]
-            need = half[:2] + he[n, :2] + 0.001 - np.abs(d)
-            if np.all(need > 0):  # overlapping: push along the axis needing the least
-                ax = int(np.argmin(need))
-                t[ax] += np.copysign(need[ax], d[ax] if d[ax] != 0 else 1.0)
-        return t[:2]
-
     def _act_one(self, w, pos, he, up, held) -> np.ndarray:
         plan = self.plans[w]
         if plan is None:
             plan = self._plan(w, pos, he, up, held)
-        in_place = self._in_place(plan, pos, up, held)
+        targets, in_place = self._track(plan, pos, he, up, held)
         if np.any(plan.placed & ~in_place):
             plan = self._plan(w, pos, he, up, held)
-            in_place = self._in_place(plan, pos, up, held)
+            targets, in_place = self._track(plan, pos, he, up, held)
         plan.placed |= in_place
         self.plans[w] = plan
         todo = [int(p) for p in self._order if not in_place[p]]
@@ -309,12 +340,12 @@ class OptimalExpert:
         if hand.size:
             k = int(hand[0])
             if nxt is not None and plan.slots[nxt] == k:
-                if self._occupants(plan, nxt, pos, he, held, in_place).size == 0:
-                    return self._place_xy(plan, nxt, pos, he, in_place) - dy
+                if self._occupants(plan, targets, nxt, pos, he, held, in_place).size == 0:
+                    return targets[nxt, :2] - dy
             return self._free_spot(w, self._obj_half[k], pos, he, held, plan, exclude=k) - dy
         if nxt is None:
             return self._free_spot(w, np.full(3, 0.015), pos, he, held, plan)
-        occ = self._occupants(plan, nxt, pos, he, held, in_place)
+        occ = self._occupants(plan, targets, nxt, pos, he, held, in_place)
         if occ.size:
             top = occ[np.argmax(pos[occ, 2] + he[occ, 2])]
             return pos[top, :2].copy()
@@ -330,8 +361,15 @@ class CubesDataPolicy:
 
     MODE_RANDOM, MODE_PICK, MODE_PLACE = 0, 1, 2
 
-    def __init__(self, task: Task | None, kinds, nworld: int, rng: np.random.Generator,
-                 p_structured: float = 0.7, noise_std: float = 0.01):
+    def __init__(
+        self,
+        task: Task | None,
+        kinds,
+        nworld: int,
+        rng: np.random.Generator,
+        p_structured: float = 0.7,
+        noise_std: float = 0.01,
+    ):
         self.task = task
         self.kinds = tuple(kinds)
         self.nworld = int(nworld)
@@ -372,8 +410,15 @@ class CubesDataPolicy:
 class ShapesDataPolicy:
     """Shapes data policy: the task's optimal expert with 80 %, random actions otherwise."""
 
-    def __init__(self, task: Task, kinds, nworld: int, rng: np.random.Generator,
-                 p_expert: float = 0.8, p_pick_object: float = 0.5):
+    def __init__(
+        self,
+        task: Task,
+        kinds,
+        nworld: int,
+        rng: np.random.Generator,
+        p_expert: float = 0.8,
+        p_pick_object: float = 0.5,
+    ):
         self.task = task
         self.kinds = tuple(kinds)
         self.nworld = int(nworld)
@@ -423,7 +468,7 @@ POLICIES = ("optimal", "data", "random")
 
 
 def make_policy(name: str, task: Task, kinds, nworld: int, rng: np.random.Generator) -> Policy:
-    """Build a policy by name: 'optimal', 'data' (Cubes or Shapes flavour by ``task.env``), 'random'."""
+    """Build a policy: 'optimal', 'data' (Cubes or Shapes flavour by ``task.env``), 'random'."""
     if name == "optimal":
         return OptimalExpert(task, kinds, nworld, rng)
     if name == "data":

@@ -165,7 +165,8 @@ def _grid_task(name: str, split: str, heights: dict[tuple[int, int], int], desc:
                 support = () if level == 0 else (index[(i, j, level - 1)],)
                 z = 0.5 * LEVEL_HEIGHT + level * LEVEL_HEIGHT
                 index[(i, j, level)] = len(parts)
-                parts.append(Part(BlockType.CUBE, (i * ROW_PITCH, j * ROW_SPACING, z), level, support))
+                offset = (i * ROW_PITCH, j * ROW_SPACING, z)
+                parts.append(Part(BlockType.CUBE, offset, level, support))
     rels: list[Relation] = []
     for p, part in enumerate(parts):
         if part.support:
@@ -189,23 +190,46 @@ def _grid_task(name: str, split: str, heights: dict[tuple[int, int], int], desc:
             a, b, c, d = (ground[c] for c in square)
             rels.append(Relation("parallel", (a, b, c, d)))
     structure = " ".join(f"{i},{j}:{h}" for (i, j), h in sorted(heights.items()))
-    return Task(name, "cubes", split, CUBES_MAX_ACTIONS, structure, desc, tuple(parts),
-                tuple(rels), tuple(range(len(parts))))
+    return Task(
+        name,
+        "cubes",
+        split,
+        CUBES_MAX_ACTIONS,
+        structure,
+        desc,
+        tuple(parts),
+        tuple(rels),
+        tuple(range(len(parts))),
+    )
 
 
 def _cubes_tasks() -> list[Task]:
     return [
         _grid_task("stack4", "train", {(0, 0): 4}, "a tower of 4 cubes"),
-        _grid_task("wall", "zero_shot", {(0, 0): 2, (0, 1): 2, (0, 2): 2},
-                   "a row of 3 cubes on the table with 3 cubes on top"),
-        _grid_task("stairs", "zero_shot", {(0, 0): 3, (0, 1): 2, (0, 2): 1},
-                   "a row of 3 columns of heights 3, 2, 1"),
-        _grid_task("wall_on_ground", "zero_shot",
-                   {(0, 0): 1, (0, 1): 1, (0, 2): 1, (1, 0): 1, (1, 1): 1, (1, 2): 1},
-                   "two parallel rows of 3 cubes flat on the table"),
-        _grid_task("stairs_on_ground", "zero_shot",
-                   {(0, 0): 1, (0, 1): 1, (0, 2): 1, (1, 0): 1, (1, 1): 1, (2, 0): 1},
-                   "rows of 3, 2 and 1 cubes flat on the table, aligned at one end"),
+        _grid_task(
+            "wall",
+            "zero_shot",
+            {(0, 0): 2, (0, 1): 2, (0, 2): 2},
+            "a row of 3 cubes on the table with 3 cubes on top",
+        ),
+        _grid_task(
+            "stairs",
+            "zero_shot",
+            {(0, 0): 3, (0, 1): 2, (0, 2): 1},
+            "a row of 3 columns of heights 3, 2, 1",
+        ),
+        _grid_task(
+            "wall_on_ground",
+            "zero_shot",
+            {(0, 0): 1, (0, 1): 1, (0, 2): 1, (1, 0): 1, (1, 1): 1, (1, 2): 1},
+            "two parallel rows of 3 cubes flat on the table",
+        ),
+        _grid_task(
+            "stairs_on_ground",
+            "zero_shot",
+            {(0, 0): 1, (0, 1): 1, (0, 2): 1, (1, 0): 1, (1, 1): 1, (2, 0): 1},
+            "rows of 3, 2 and 1 cubes flat on the table, aligned at one end",
+        ),
     ]
 
 
@@ -282,13 +306,23 @@ def _shapes_task(structure: str, split: str) -> Task:
         base += height
     names = {"1b": "cube", "2b": "two cubes", "1l": "brick", "1r": "triangle", "2r": "roof"}
     desc = " on ".join(names[t] for t in reversed(tokens))
-    return Task(structure, "shapes", split, 2 * len(parts), structure, desc, tuple(parts),
-                tuple(rels), tuple(range(len(parts))))
+    return Task(
+        structure,
+        "shapes",
+        split,
+        2 * len(parts),
+        structure,
+        desc,
+        tuple(parts),
+        tuple(rels),
+        tuple(range(len(parts))),
+    )
 
 
 def _shapes_tasks() -> list[Task]:
-    return [_shapes_task(s, "train" if s in SHAPES_TRAIN else "zero_shot")
-            for s in SHAPES_STRUCTURES]
+    return [
+        _shapes_task(s, "train" if s in SHAPES_TRAIN else "zero_shot") for s in SHAPES_STRUCTURES
+    ]
 
 
 TASKS: dict[str, dict[str, Task]] = {
@@ -325,11 +359,14 @@ def quat_to_mat(quat: np.ndarray) -> np.ndarray:
     q = np.asarray(quat, dtype=np.float64)
     q = q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
 
 
 def half_sizes(kinds) -> np.ndarray:
@@ -402,16 +439,23 @@ class _Geometry:
         if rel.name == "on":
             return self.on[:, c[0], c[1]]
         if rel.name == "on2":
-            return (self.above[:, c[0], c[1]] & self.above[:, c[0], c[2]]
-                    & self.mid[:, c[0], c[1], c[2]])
+            return (
+                self.above[:, c[0], c[1]]
+                & self.above[:, c[0], c[2]]
+                & self.mid[:, c[0], c[1], c[2]]
+            )
         if rel.name == "pair_on":
-            return (self.above[:, c[0], c[2]] & self.above[:, c[1], c[2]]
-                    & self.mid[:, c[2], c[0], c[1]])
+            return (
+                self.above[:, c[0], c[2]]
+                & self.above[:, c[1], c[2]]
+                & self.mid[:, c[2], c[0], c[1]]
+            )
         if rel.name == "side":
             return self.side[:, c[0], c[1]]
         if rel.name == "row":
-            return (self.side[:, c[0], c[1]] & self.side[:, c[1], c[2]]
-                    & self.col[:, c[0], c[1], c[2]])
+            return (
+                self.side[:, c[0], c[1]] & self.side[:, c[1], c[2]] & self.col[:, c[0], c[1], c[2]]
+            )
         if rel.name == "parallel":
             xy = self.xy
             dv = (xy[:, c[1]] - xy[:, c[0]]) - (xy[:, c[3]] - xy[:, c[2]])

@@ -45,8 +45,11 @@ class KinematicSim:
                 k = int(np.flatnonzero(self.held[w])[0])
                 cx, cy = x, y + self.dy[w]
                 others = ~self.held[w]
-                ov = (np.abs(p[:, 0] - cx) < h[:, 0] + h[k, 0] - 1e-9) & (
-                    np.abs(p[:, 1] - cy) < h[:, 1] + h[k, 1] - 1e-9) & others
+                ov = (
+                    (np.abs(p[:, 0] - cx) < h[:, 0] + h[k, 0] - 1e-9)
+                    & (np.abs(p[:, 1] - cy) < h[:, 1] + h[k, 1] - 1e-9)
+                    & others
+                )
                 base = float(np.max(p[ov, 2] + h[ov, 2])) if ov.any() else 0.0
                 p[k] = (cx, cy, base + h[k, 2])
                 self.held[w, k] = False
@@ -62,24 +65,27 @@ class KinematicSim:
 
 
 def random_placement(kinds, nworld: int, rng: np.random.Generator) -> np.ndarray:
-    """Objects flat on the table, inside the workspace, with BulletArm's minimum separations."""
+    """Objects flat on the table, inside the workspace, with BulletArm's minimum separations
+    (the larger of the two objects' values); the widest objects are placed first."""
     half = half_sizes(kinds)
     sep = np.array([BLOCK_SPECS[k].min_separation for k in kinds])
+    order = np.argsort(-sep, kind="stable")
     pos = np.zeros((nworld, len(kinds), 3))
     for w in range(nworld):
         while True:
-            ok = True
-            for n in range(len(kinds)):
-                for _ in range(1000):
-                    xy = rng.uniform(LO + half[n, :2], HI - half[n, :2])
-                    d = np.linalg.norm(pos[w, :n, :2] - xy, axis=-1)
-                    if np.all(d >= np.maximum(sep[:n], sep[n])):
-                        break
+            done: list[int] = []
+            for n in order:
+                xy = rng.uniform(LO + half[n, :2], HI - half[n, :2], size=(256, 2))
+                if done:
+                    d = np.linalg.norm(xy[:, None, :] - pos[w, done, :2][None], axis=-1)
+                    ok = np.all(d >= np.maximum(sep[done], sep[n])[None], axis=1)
                 else:
-                    ok = False
+                    ok = np.ones(len(xy), dtype=bool)
+                if not ok.any():
                     break
-                pos[w, n] = (xy[0], xy[1], half[n, 2])
-            if ok:
+                pos[w, n] = (*xy[np.argmax(ok)], half[n, 2])
+                done.append(int(n))
+            if len(done) == len(kinds):
                 break
     return pos
 
@@ -190,13 +196,16 @@ def _rollout(name, env, taskname, seed, steps=12, nworld=6):
     return np.stack(acts)
 
 
-@pytest.mark.parametrize("name,env,task", [
-    ("optimal", "cubes", "wall"),
-    ("optimal", "shapes", "2b1l2r"),
-    ("data", "cubes", "stack4"),
-    ("data", "shapes", "1l2b2r"),
-    ("random", "shapes", "1b1r"),
-])
+@pytest.mark.parametrize(
+    "name,env,task",
+    [
+        ("optimal", "cubes", "wall"),
+        ("optimal", "shapes", "2b1l2r"),
+        ("data", "cubes", "stack4"),
+        ("data", "shapes", "1l2b2r"),
+        ("random", "shapes", "1b1r"),
+    ],
+)
 def test_policies_are_reproducible(name, env, task):
     a = _rollout(name, env, task, seed=11)
     b = _rollout(name, env, task, seed=11)

@@ -101,7 +101,7 @@ def main() -> None:
                         help="skip the plain-MuJoCo baseline above this nworld")
     parser.add_argument("--out", default="sim_throughput.json")
     args = parser.parse_args()
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     rows = []
     for n in args.nworld:
         row = {"mjwarp": bench_mjwarp(n, args.device, args.primitives)}

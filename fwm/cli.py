@@ -47,6 +47,10 @@ def _check_device(device: str) -> None:
         return
     if not (device == "cuda" or (device.startswith("cuda:") and device[5:].isdigit())):
         raise UsageError(f"unknown device {device!r}; use cpu, cuda or cuda:N")
+    import torch
+
+    if not torch.cuda.is_available():
+        raise UsageError(f"device {device!r} requested but no CUDA device is available")
     import warp as wp
 
     if not wp.is_cuda_available():
@@ -98,6 +102,9 @@ def _rollout(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``fwm`` console script."""
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
     try:
         args = _build_parser().parse_args(argv)
         if args.group == "sim" and args.command == "rollout":

@@ -23,7 +23,15 @@ import warp as wp
 
 from sim import ik
 from sim.blocks import BLOCK_SPECS, WORKSPACE_X, WORKSPACE_Y, block_sizes
-from sim.scene import ARM_KP, ARM_KV, FINGER_STROKE, HOME_QPOS, TOOL_OFFSET, SceneConfig, build_model
+from sim.scene import (
+    ARM_KP,
+    ARM_KV,
+    FINGER_STROKE,
+    HOME_QPOS,
+    TOOL_OFFSET,
+    SceneConfig,
+    build_model,
+)
 
 PRE_HEIGHT = 0.10
 """Height of the pre-grasp / pre-place pose above the target [m]."""
@@ -79,10 +87,10 @@ class EnvConfig:
     colors: str = "single"
     random_yaw: bool = False
     """Random initial block yaw; the gripper's yaw stays 0, so default is axis-aligned blocks."""
-    nconmax: int = 48
+    nconmax: int = 64
     """Contacts per world. Measured peak in Shapes with all 8 blocks stacked and a grasp: see
     benchmarks/RESULTS.md; overflowing worlds are flagged unstable, never used silently."""
-    njmax: int = 192
+    njmax: int = 320
     """Constraint rows per world (elliptic contacts take up to 6 rows each)."""
     schedule: Schedule = field(default_factory=Schedule)
 
@@ -117,8 +125,8 @@ def _set_ctrl(
     w, j = wp.tid()
     t = t_arr[0]
     nseg = seg_end.shape[0]
-    k = int(0)
-    start = int(0)
+    k = 0
+    start = 0
     for i in range(nseg - 1):
         if t >= seg_end[i]:
             k = i + 1
@@ -134,6 +142,14 @@ def _set_ctrl(
 @wp.kernel
 def _tick(t_arr: wp.array(dtype=int)):
     t_arr[0] = t_arr[0] + 1
+
+
+@wp.kernel
+def _track_peak(nefc: wp.array(dtype=int), nacon: wp.array(dtype=int),
+                peak: wp.array2d(dtype=int)):
+    w = wp.tid()
+    wp.atomic_max(peak, w, 0, nefc[w])
+    wp.atomic_max(peak, w, 1, nacon[0])
 
 
 @wp.kernel
@@ -157,8 +173,8 @@ def _finger_touch(
     wp.atomic_min(min_dist, w, dist)
     if dist > TOUCH_DIST:
         return
-    side = int(-1)
-    obj = int(-1)
+    side = -1
+    obj = -1
     if g[0] == pad_left or g[1] == pad_left:
         side = 0
     if g[0] == pad_right or g[1] == pad_right:
@@ -201,6 +217,7 @@ class BatchedEnv:
             geom_obj[self.index.obj_geom] = np.arange(self.nobj)
             self._geom_obj = wp.array(geom_obj, dtype=int)
             self._touch = wp.zeros((nworld, self.nobj, 2), dtype=int)
+            self._peak = wp.zeros((nworld, 2), dtype=int)
             self._min_dist = wp.zeros(nworld, dtype=float)
             self._ray_pnt = wp.zeros((nworld, 9), dtype=wp.vec3)
             self._ray_vec = wp.array(
@@ -395,6 +412,8 @@ class BatchedEnv:
                       inputs=[self._keys, self._seg_end, self._t, self._ff_gain,
                               self.mj_model.opt.timestep], outputs=[self.data.ctrl])
             mjw.step(self.model, self.data)
+            wp.launch(_track_peak, dim=self.nworld, inputs=[self.data.nefc, self.data.nacon],
+                      outputs=[self._peak])
             if self._record is not None:
                 self._record_step()
             wp.launch(_tick, dim=1, inputs=[self._t])
@@ -436,6 +455,13 @@ class BatchedEnv:
             | (pos[..., 2] < -0.05).any(axis=1)
         )
         return held, unstable
+
+    def peak_usage(self) -> dict[str, int]:
+        """Peak constraint rows in any world and peak contacts of the whole batch, over all
+        physics steps so far, next to the configured limits (how nconmax/njmax were chosen)."""
+        peak = self._peak.numpy()
+        return dict(nefc=int(peak[:, 0].max()), njmax=self.config.njmax,
+                    nacon=int(peak[:, 1].max()), naconmax=self.config.nconmax * self.nworld)
 
     # -------------------------------------------------------------- recording
     def start_recording(self) -> None:

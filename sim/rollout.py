@@ -19,6 +19,7 @@ from tqdm import tqdm
 from sim.env import BatchedEnv, EnvConfig
 from sim.experts import make_policy
 from sim.render import BatchRenderer, tile_views
+from sim.scene import camera_parameters
 from sim.tasks import get_task, goal_reached, zero_shot_reached
 
 
@@ -56,6 +57,8 @@ def run_rollout(cfg: RolloutConfig, progress: bool = True) -> dict:
                                colors=cfg.colors))
     policy = make_policy(cfg.policy, task, env.kinds, nworld, np.random.default_rng(cfg.seed + 1))
     renderer = BatchRenderer(env, segmentation=False) if cfg.images > 0 else None
+    (out / "cameras.json").write_text(json.dumps(
+        camera_parameters(env.mj_model, env.scene_config.image_size), indent=2))
     if cfg.save_states:
         (out / "model.xml").write_text(env.export_model_xml())
         (out / "states").mkdir(exist_ok=True)
@@ -90,7 +93,7 @@ def run_rollout(cfg: RolloutConfig, progress: bool = True) -> dict:
             done = active & (success | result.unstable | (steps >= task.max_actions))
             if not done.any():
                 continue
-            if renderer is not None and any(episode_id[w] < cfg.images for w in np.flatnonzero(done)):
+            if renderer is not None and (episode_id[done] < cfg.images).any():
                 rgb = renderer.render()[0].cpu().numpy()
                 for w in np.flatnonzero(done):
                     if episode_id[w] < cfg.images:
@@ -147,6 +150,7 @@ def summarize(cfg: RolloutConfig, episodes: list[dict], env: BatchedEnv, wall: f
         physics_steps_per_primitive=env.config.schedule.total,
         seconds_per_primitive=env.config.schedule.total * env.mj_model.opt.timestep,
         unstable_worlds=env.unstable_count,
+        constraint_usage=env.peak_usage(),
         zero_shot_goal_episodes=sum(e["zero_shot_goal"] for e in episodes),
         wall_time_s=wall,
         interrupted=interrupted,

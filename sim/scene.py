@@ -213,14 +213,17 @@ def build_spec(config: SceneConfig) -> mujoco.MjSpec:
     opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.visual.global_.offwidth = max(640, config.image_size)
     spec.visual.global_.offheight = max(480, config.image_size)
+    spec.visual.headlight.ambient = [0.2, 0.2, 0.2]
+    spec.visual.headlight.diffuse = [0.3, 0.3, 0.3]
     spec.stat.center = [0.4, 0.0, 0.1]
     spec.stat.extent = 1.0
 
-    spec.worldbody.add_light(name="sun", pos=[0.5, 0, 1.5], dir=[0, 0, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
-                             diffuse=[0.7, 0.7, 0.7], castshadow=0)
+    spec.worldbody.add_light(name="sun", pos=[0.5, 0, 1.5], dir=[0, 0, -1],
+                             type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
+                             diffuse=[0.5, 0.5, 0.5], castshadow=0)
     spec.worldbody.add_geom(
         name="table", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[1.0, 1.0, 0.01],
-        rgba=[0.78, 0.78, 0.74, 1], contype=_BLOCK_BIT, conaffinity=_BLOCK_BIT, group=0,
+        rgba=[0.55, 0.55, 0.52, 1], contype=_BLOCK_BIT, conaffinity=_BLOCK_BIT, group=0,
     )
     for cam in config.cameras:
         pos, target = np.array(cam.pos, float), np.array(cam.target, float)
@@ -325,3 +328,29 @@ def build_model(config: SceneConfig) -> tuple[mujoco.MjModel, SceneIndex]:
     """Compile the scene and index it."""
     model = build_spec(config).compile()
     return model, index_model(model, config)
+
+
+def camera_parameters(model: mujoco.MjModel, image_size: int) -> dict[str, dict]:
+    """Pinhole intrinsics and extrinsics of every camera, for export next to rendered data.
+
+    ``K`` is the 3 × 3 intrinsic matrix for a square ``image_size`` image (pixel centres at
+    half-integers, y down); ``pos``/``xmat`` give the camera frame in its parent body's frame
+    (the world for side cameras, the hand for hand cameras); MuJoCo cameras look along −z with
+    +y up.
+    """
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    out = {}
+    for cam in range(model.ncam):
+        f = 0.5 * image_size / np.tan(np.deg2rad(model.cam_fovy[cam]) / 2)
+        c = 0.5 * image_size
+        quat = model.cam_quat[cam]
+        xmat = np.zeros(9)
+        mujoco.mju_quat2Mat(xmat, quat)
+        out[model.camera(cam).name] = dict(
+            K=[[f, 0.0, c], [0.0, f, c], [0.0, 0.0, 1.0]],
+            fovy_deg=float(model.cam_fovy[cam]), width=image_size, height=image_size,
+            parent_body=model.body(model.cam_bodyid[cam]).name,
+            pos=model.cam_pos[cam].tolist(), xmat=xmat.reshape(3, 3).tolist(),
+        )
+    return out

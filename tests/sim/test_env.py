@@ -1,0 +1,134 @@
+"""Physics acceptance tests of the batched MJWarp environment, on Warp's CPU device."""
+
+from __future__ import annotations
+
+import mujoco
+import mujoco_warp as mjw
+import numpy as np
+import pytest
+import torch
+import warp as wp
+
+from sim import ik
+from sim.env import BatchedEnv, EnvConfig
+from sim.scene import HOME_QPOS, TOOL_OFFSET, build_model, default_config
+
+
+@pytest.fixture(scope="module")
+def env() -> BatchedEnv:
+    return BatchedEnv(EnvConfig(env="cubes", nworld=2, seed=3))
+
+
+def test_model_compiles_in_mujoco_and_mjwarp_with_matching_kinematics():
+    model, index = build_model(default_config())
+    rng = np.random.default_rng(0)
+    data = mujoco.MjData(model)
+    qpos = np.tile(model.qpos0, (3, 1))
+    qpos[:, index.arm_qpos] = rng.uniform(-2.5, 2.5, (3, 6))
+    with wp.ScopedDevice("cpu"):
+        m = mjw.put_model(model)
+        d = mjw.make_data(model, nworld=3)
+        d.qpos.assign(qpos.astype(np.float32))
+        mjw.kinematics(m, d)
+        xpos = d.xpos.numpy()
+        site = d.site_xpos.numpy()
+    for w in range(3):
+        data.qpos[:] = qpos[w]
+        mujoco.mj_kinematics(model, data)
+        np.testing.assert_allclose(xpos[w], data.xpos, atol=2e-5)
+        flange = ik.fk(torch.tensor(qpos[w, index.arm_qpos], dtype=torch.float64)).numpy()
+        tcp = flange[:3, 3] + TOOL_OFFSET * flange[:3, 2]
+        np.testing.assert_allclose(data.site_xpos[index.tcp_site], tcp, atol=1e-9)
+        np.testing.assert_allclose(site[w, index.tcp_site], tcp, atol=2e-5)
+
+
+def test_home_is_top_down_and_behind_the_workspace():
+    flange = ik.fk(torch.tensor(HOME_QPOS, dtype=torch.float64)).numpy()
+    assert flange[2, 2] < -0.999
+    tcp = flange[:3, 3] + TOOL_OFFSET * flange[:3, 2]
+    assert tcp[0] < 0.3 and tcp[2] > 0.35
+
+
+def test_pick_lifts_the_cube_and_a_pick_beside_a_block_grasps_nothing(env: BatchedEnv):
+    env.reset()
+    pos0, _ = env.object_poses()
+    xy = pos0[:, 0, :2].copy()
+    xy[1, 1] += 0.045 * np.sign(-xy[1, 1] + 1e-9)  # world 1: 4.5 cm beside cube 0
+    env.start_recording()
+    result = env.step(xy)
+    rec = env.stop_recording()
+    pos1, _ = env.object_poses()
+    assert result.held[0, 0] and result.held[0].sum() == 1
+    assert pos1[0, 0, 2] - pos0[0, 0, 2] >= 0.05
+    assert not result.held[1].any()
+    np.testing.assert_allclose(pos1[1, :, 2], pos0[1, :, 2], atol=2e-3)
+    # While lifting and moving home, the cube stays between the fingers.
+    data = mujoco.MjData(env.mj_model)
+    lift_start = sum(env.config.schedule.segments()[:3])
+    for t in range(lift_start, rec.shape[0], 20):
+        data.qpos[:] = rec[t, 0]
+        mujoco.mj_kinematics(env.mj_model, data)
+        tcp = data.site_xpos[env.index.tcp_site]
+        cube = data.xpos[env.index.obj_body[0]]
+        assert np.linalg.norm(cube - tcp) < 0.012, t
+
+
+def test_place_builds_a_two_stack_that_stands(env: BatchedEnv):
+    assert env.held[0, 0], "depends on the pick test"
+    pos, _ = env.object_poses()
+    target = pos[0, 1, :2]
+    xy = np.stack([target, pos[1, 2, :2] + [0.0, 0.2]])
+    result = env.step(xy, active=np.array([True, False]))
+    assert not result.held[0].any()
+    # Hold still for > 2 s (idle primitives keep the arm home) and check the stack stands.
+    for _ in range(3):
+        env.step(xy, active=np.array([False, False]))
+    pos2, quat2 = env.object_poses()
+    top, bottom = pos2[0, 0], pos2[0, 1]
+    assert abs(top[2] - 0.045) < 0.004
+    assert np.linalg.norm(top[:2] - bottom[:2]) < 0.01
+    assert abs(quat2[0, 0, 0]) > np.cos(np.deg2rad(10) / 2)
+    assert not result.unstable.any()
+
+
+def test_reset_mask_leaves_other_worlds_bit_identical(env: BatchedEnv):
+    fields = ("qpos", "qvel", "ctrl", "act", "qacc_warmstart", "time", "xpos")
+    before = {f: getattr(env.data, f).numpy().copy() for f in fields}
+    env.reset(np.array([False, True]))
+    for f in fields:
+        after = getattr(env.data, f).numpy()
+        np.testing.assert_array_equal(after[0], before[f][0], err_msg=f)
+    assert not np.array_equal(env.data.qpos.numpy()[1], before["qpos"][1])
+
+
+def test_unreachable_target_fails_cleanly(env: BatchedEnv):
+    env.reset()
+    pos0, _ = env.object_poses()
+    xy = np.array([[2.0, 0.0], [0.5, 0.0]])
+    result = env.step(xy)
+    assert result.ik_failed.tolist() == [True, False]
+    assert np.isfinite(env.world_qpos()).all()
+    np.testing.assert_allclose(env.world_qpos()[0, :6], HOME_QPOS, atol=5e-3)
+    pos1, _ = env.object_poses()
+    np.testing.assert_allclose(pos1[0], pos0[0], atol=2e-3)
+
+
+def test_bad_inputs_raise(env: BatchedEnv):
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.full((2, 2), np.nan))
+    with pytest.raises(ValueError, match="mask"):
+        env.reset(np.ones(5, bool))
+    with pytest.raises(ValueError, match="nworld"):
+        BatchedEnv(EnvConfig(nworld=0))
+
+
+def test_exported_model_replays_in_mujoco(env: BatchedEnv, tmp_path):
+    xml = env.export_model_xml()
+    model = mujoco.MjModel.from_xml_string(xml)
+    assert model.nq == env.mj_model.nq and model.nbody == env.mj_model.nbody
+    data = mujoco.MjData(model)
+    data.qpos[:] = env.world_qpos()[1]
+    mujoco.mj_forward(model, data)
+    np.testing.assert_allclose(data.xpos, env.xpos[1].double().numpy(), atol=1e-4)

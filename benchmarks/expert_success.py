@@ -45,6 +45,7 @@ def main() -> None:
                     row = dict(env=env, task=task.name, split=split, episodes=s["episodes"],
                                success_rate=s["success_rate"], mean_actions=s["mean_actions"],
                                max_actions=task.max_actions, unstable=s["unstable_worlds"],
+                               constraint_usage=s["constraint_usage"],
                                wall_s=time.perf_counter() - t0)
                     rows.append(row)
                     print(f"{env:7s} {task.name:17s} {split:9s} success {row['success_rate']:6.1%}"

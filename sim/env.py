@@ -125,8 +125,8 @@ def _set_ctrl(
     w, j = wp.tid()
     t = t_arr[0]
     nseg = seg_end.shape[0]
-    k = 0
-    start = 0
+    k = int(0)
+    start = int(0)
     for i in range(nseg - 1):
         if t >= seg_end[i]:
             k = i + 1
@@ -236,6 +236,8 @@ class BatchedEnv:
         self.xquat = wp.to_torch(self.data.xquat)
         self.home = torch.tensor(HOME_QPOS, dtype=torch.float64, device=self.torch_device)
         self.held = np.zeros((nworld, self.nobj), dtype=bool)
+        self.episode_steps = np.zeros(nworld, dtype=np.int64)
+        """Primitives executed by each world since its last reset."""
         self.unstable_count = 0
         self.physics_steps = 0
         self.reset()
@@ -321,6 +323,7 @@ class BatchedEnv:
         ctrl[:, 6] = 0.0
         self.ctrl[rows] = ctrl
         self.held[mask] = False
+        self.episode_steps[mask] = 0
         mjw.forward(self.model, self.data)
 
     # ------------------------------------------------------------- primitives
@@ -400,6 +403,7 @@ class BatchedEnv:
         self._run_schedule()
         mjw.forward(self.model, self.data)
         self.held, unstable = self._inspect()
+        self.episode_steps += active
         self.physics_steps += self.config.schedule.total
         if unstable.any():
             self.unstable_count += int(unstable.sum())

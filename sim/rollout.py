@@ -65,7 +65,6 @@ def run_rollout(cfg: RolloutConfig, progress: bool = True) -> dict:
 
     episode_id = np.arange(nworld)
     next_id = nworld
-    steps = np.zeros(nworld, int)
     zero_shot_hit = np.zeros(nworld, bool)
     active = np.ones(nworld, bool)
     traj: list[list[np.ndarray]] = [[q] for q in env.world_qpos()] if cfg.save_states else []
@@ -85,7 +84,7 @@ def run_rollout(cfg: RolloutConfig, progress: bool = True) -> dict:
                 rec = env.stop_recording()
                 for w in np.flatnonzero(active):
                     traj[w].append(rec[:, w])
-            steps += active
+            steps = env.episode_steps
             pos, quat = env.object_poses()
             success = goal_reached(task, env.kinds, pos, quat, env.held) & ~result.unstable
             if task.split == "train":
@@ -119,7 +118,6 @@ def run_rollout(cfg: RolloutConfig, progress: bool = True) -> dict:
                 policy.reset(restart)
                 episode_id[restart] = np.arange(next_id, next_id + nrestart)
                 next_id += nrestart
-                steps[restart] = 0
                 zero_shot_hit[restart] = False
                 if cfg.save_states:
                     qpos0 = env.world_qpos()

@@ -24,6 +24,7 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--env", nargs="+", default=["cubes", "shapes"])
     parser.add_argument("--tasks", nargs="*", default=None, help="subset of task names")
+    parser.add_argument("--split", nargs="+", default=["train", "zero_shot"])
     parser.add_argument("--episodes", type=int, default=4)
     parser.add_argument("--worlds", type=int, default=4)
     parser.add_argument("--seed", type=int, default=0)
@@ -33,7 +34,7 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for env in args.env:
-            for split in ("train", "zero_shot"):
+            for split in args.split:
                 for task in tasks_for(env, split):
                     if args.tasks and task.name not in args.tasks:
                         continue

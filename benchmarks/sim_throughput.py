@@ -102,24 +102,28 @@ def main() -> None:
     parser.add_argument("--out", default="sim_throughput.json")
     args = parser.parse_args()
     wp.config.log_level = wp.LOG_WARNING
-    rows = []
-    for n in args.nworld:
-        row = {"mjwarp": bench_mjwarp(n, args.device, args.primitives)}
-        if n <= args.mujoco_max_nworld:
-            row["mujoco"] = bench_mujoco(n, args.primitives)
-        rows.append(row)
-        w = row["mjwarp"]
-        m = row.get("mujoco")
-        print(f"nworld {n:6d} | MJWarp({args.device}) {w['world_steps_per_s']:12.0f} world-steps/s "
-              f"{w['primitives_per_s']:9.2f} prim/s | MuJoCo(CPU x{m['threads'] if m else 0}) "
-              f"{m['world_steps_per_s'] if m else float('nan'):12.0f} world-steps/s "
-              f"{m['primitives_per_s'] if m else float('nan'):9.2f} prim/s | ratio "
-              f"{(w['world_steps_per_s'] / m['world_steps_per_s']) if m else float('nan'):6.2f}",
-              flush=True)
     info = dict(device=args.device, gpu=wp.get_device(args.device).name,
                 cpu=platform.processor() or platform.machine(), cpu_threads=os.cpu_count(),
-                rows=rows)
-    with open(args.out, "w") as f:
+                rows=[])
+    for n in args.nworld:
+        w = bench_mjwarp(n, args.device, args.primitives)
+        print(f"nworld {n:6d} | MJWarp({args.device}) {w['world_steps_per_s']:12.0f} world-steps/s"
+              f" {w['primitives_per_s']:9.2f} prim/s", flush=True)
+        row = {"mjwarp": w}
+        info["rows"].append(row)
+        _write(args.out, info)
+        if n <= args.mujoco_max_nworld:
+            m = bench_mujoco(n, args.primitives)
+            row["mujoco"] = m
+            print(f"nworld {n:6d} | MuJoCo(CPU x{m['threads']}) {m['world_steps_per_s']:12.0f} "
+                  f"world-steps/s {m['primitives_per_s']:9.2f} prim/s | MJWarp/MuJoCo "
+                  f"{w['world_steps_per_s'] / m['world_steps_per_s']:6.2f}", flush=True)
+            _write(args.out, info)
+
+
+def _write(path: str, info: dict) -> None:
+    """Write results after every measurement, so a crash keeps what was measured."""
+    with open(path, "w") as f:
         json.dump(info, f, indent=2)
 
 

@@ -50,6 +50,12 @@ GRIPPER_RELEASE = 0.015
 TOUCH_DIST = 0.002
 """A contact closer than this counts as a finger touching an object [m]."""
 MAX_QVEL = 100.0
+_OVERFLOW_UNSTABLE = int(
+    mjw.OverflowType.NEFC | mjw.OverflowType.NJMAX_NNZ | mjw.OverflowType.BROADPHASE
+    | mjw.OverflowType.NARROWPHASE | mjw.OverflowType.CCD | mjw.OverflowType.NVMAX
+    | mjw.OverflowType.EPA_HORIZON
+)
+"""Buffer overflows that drop contacts or constraints; solver iteration limits are not."""
 _GEOMGROUP_SCENE = mjw.vec6(1, 0, 0, 0, 0, 0) if hasattr(mjw, "vec6") else \
     wp.types.vector(6, float)(1.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 MAX_PENETRATION = 0.01
@@ -204,6 +210,7 @@ class BatchedEnv:
         nworld = config.nworld
         with wp.ScopedDevice(self.device):
             self.model = mjw.put_model(self.mj_model)
+            self.model.opt.warn_overflow = _OVERFLOW_UNSTABLE
             self.data = mjw.make_data(
                 self.mj_model, nworld=nworld, nconmax=config.nconmax, njmax=config.njmax,
                 naconmax=config.nconmax * nworld,
@@ -239,6 +246,9 @@ class BatchedEnv:
         self.episode_steps = np.zeros(nworld, dtype=np.int64)
         """Primitives executed by each world since its last reset."""
         self.unstable_count = 0
+        self.unstable_reasons = dict.fromkeys(
+            ("nan", "velocity", "penetration", "overflow", "below_table"), 0)
+        """How often each instability criterion fired (a world can trip several at once)."""
         self.physics_steps = 0
         self.reset()
 
@@ -299,6 +309,10 @@ class BatchedEnv:
         Worlds outside the mask are left bit-identical. ``block_qpos`` (nreset, nobj, 7) sets the
         block poses explicitly instead of sampling them.
         """
+        with wp.ScopedDevice(self.device):
+            self._reset(mask, block_qpos)
+
+    def _reset(self, mask: np.ndarray | None, block_qpos: np.ndarray | None) -> None:
         mask = np.ones(self.nworld, bool) if mask is None else np.asarray(mask, bool)
         if mask.shape != (self.nworld,):
             raise ValueError(f"reset mask must have shape ({self.nworld},), got {mask.shape}")
@@ -329,6 +343,10 @@ class BatchedEnv:
     # ------------------------------------------------------------- primitives
     def height_at(self, xy: np.ndarray) -> np.ndarray:
         """Highest point of the table or any block in a 2 × 2 cm window around each (x, y)."""
+        with wp.ScopedDevice(self.device):
+            return self._height_at(xy)
+
+    def _height_at(self, xy: np.ndarray) -> np.ndarray:
         offs = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1]), -1).reshape(9, 2) * HEIGHT_WINDOW
         pnt = np.zeros((self.nworld, 9, 3), np.float32)
         pnt[:, :, :2] = xy[:, None, :] + offs[None]
@@ -362,6 +380,10 @@ class BatchedEnv:
         ``xy`` (nworld, 2) workspace coordinates; worlds where ``active`` is False (or whose
         target is unreachable) keep the arm at home for the duration of the primitive.
         """
+        with wp.ScopedDevice(self.device):
+            return self._step(xy, active)
+
+    def _step(self, xy: np.ndarray, active: np.ndarray | None) -> StepResult:
         xy = np.asarray(xy, dtype=np.float64)
         if xy.shape != (self.nworld, 2):
             raise ValueError(f"xy must have shape ({self.nworld}, 2), got {xy.shape}")
@@ -371,7 +393,7 @@ class BatchedEnv:
         was_place = self.held.any(axis=1)
         held_obj = np.where(was_place, self.held.argmax(axis=1), -1)
 
-        surface = self.height_at(xy)
+        surface = self._height_at(xy)
         grasp_z = np.maximum(surface - PICK_DEPTH, MIN_TCP_Z)
         place_z = surface + self._held_bottom_offset(held_obj) + PLACE_CLEARANCE
         target_z = np.where(was_place, place_z, grasp_z)
@@ -447,17 +469,20 @@ class BatchedEnv:
         held = (touch[..., 0] == 1) & (touch[..., 1] == 1)
         qpos = self.qpos.cpu().numpy()
         qvel = self.qvel.cpu().numpy()
-        overflow = self.data.overflow.numpy() if hasattr(self.data, "overflow") \
-            else np.zeros(self.nworld, int)
+        overflow = self.data.overflow.numpy() & _OVERFLOW_UNSTABLE
+        self.data.overflow.zero_()
         pos, _ = self.object_poses()
-        unstable = (
-            ~np.isfinite(qpos).all(axis=1)
-            | ~np.isfinite(qvel).all(axis=1)
-            | (np.abs(qvel) > MAX_QVEL).any(axis=1)
-            | (self._min_dist.numpy() < -MAX_PENETRATION)
-            | (overflow != 0)
-            | (pos[..., 2] < -0.05).any(axis=1)
-        )
+        reasons = {
+            "nan": ~np.isfinite(qpos).all(axis=1) | ~np.isfinite(qvel).all(axis=1),
+            "velocity": (np.abs(np.nan_to_num(qvel)) > MAX_QVEL).any(axis=1),
+            "penetration": self._min_dist.numpy() < -MAX_PENETRATION,
+            "overflow": overflow != 0,
+            "below_table": (np.nan_to_num(pos[..., 2]) < -0.05).any(axis=1),
+        }
+        unstable = np.zeros(self.nworld, bool)
+        for name, flag in reasons.items():
+            self.unstable_reasons[name] += int(flag.sum())
+            unstable |= flag
         return held, unstable
 
     def peak_usage(self) -> dict[str, int]:

@@ -36,6 +36,10 @@ class BatchRenderer:
 
     def render(self) -> tuple[torch.Tensor, torch.Tensor | None]:
         """RGB (nworld, ncam, H, W, 3) uint8 and geom ids (nworld, ncam, H, W) int32 (-1: none)."""
+        with wp.ScopedDevice(self.env.device):
+            return self._render()
+
+    def _render(self) -> tuple[torch.Tensor, torch.Tensor | None]:
         env = self.env
         mjw.refit_bvh(env.model, env.data, self.context)
         mjw.render(env.model, env.data, self.context)

@@ -148,6 +148,7 @@ def summarize(cfg: RolloutConfig, episodes: list[dict], env: BatchedEnv, wall: f
         physics_steps_per_primitive=env.config.schedule.total,
         seconds_per_primitive=env.config.schedule.total * env.mj_model.opt.timestep,
         unstable_worlds=env.unstable_count,
+        unstable_reasons=env.unstable_reasons,
         constraint_usage=env.peak_usage(),
         zero_shot_goal_episodes=sum(e["zero_shot_goal"] for e in episodes),
         wall_time_s=wall,

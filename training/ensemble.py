@@ -35,7 +35,22 @@ def _stack(tensors: Sequence[torch.Tensor]) -> torch.Tensor:
     return torch.stack([t.detach() for t in tensors])
 
 
-class VLinear(nn.Module):
+class _StackedWeightBias:
+    """Copies member m's ``weight``/``bias`` (stacked along dim 0) from or to a standalone layer."""
+
+    weight: nn.Parameter
+    bias: nn.Parameter
+
+    def load_member(self, m: int, mod: nn.Module) -> None:
+        self.weight.data[m].copy_(mod.weight.data)
+        self.bias.data[m].copy_(mod.bias.data)
+
+    def export_member(self, m: int, mod: nn.Module) -> None:
+        mod.weight.data.copy_(self.weight.data[m])
+        mod.bias.data.copy_(self.bias.data[m])
+
+
+class VLinear(_StackedWeightBias, nn.Module):
     """M independent linear layers: ``(M, *, in)`` → ``(M, *, out)`` via ``baddbmm``."""
 
     def __init__(self, members: int, i: int, o: int):
@@ -64,16 +79,9 @@ class VLinear(nn.Module):
         bias = self.bias.reshape(m, *([1] * (out.dim() - 2)), self.out_features)
         return out + bias * bias_scale
 
-    def load_member(self, m: int, mod: nn.Linear) -> None:
-        self.weight.data[m].copy_(mod.weight.data)
-        self.bias.data[m].copy_(mod.bias.data)
-
-    def export_member(self, m: int, mod: nn.Linear) -> None:
-        mod.weight.data.copy_(self.weight.data[m])
-        mod.bias.data.copy_(self.bias.data[m])
 
 
-class VLayerNorm(nn.Module):
+class VLayerNorm(_StackedWeightBias, nn.Module):
     """LayerNorm over the last dim with per-member affine parameters, input ``(M, *, F)``."""
 
     def __init__(self, members: int, f: int, eps: float = 1e-5):
@@ -89,12 +97,7 @@ class VLayerNorm(nn.Module):
 
     def load_member(self, m: int, mod: nn.LayerNorm) -> None:
         assert mod.eps == self.eps
-        self.weight.data[m].copy_(mod.weight.data)
-        self.bias.data[m].copy_(mod.bias.data)
-
-    def export_member(self, m: int, mod: nn.LayerNorm) -> None:
-        mod.weight.data.copy_(self.weight.data[m])
-        mod.bias.data.copy_(self.bias.data[m])
+        super().load_member(m, mod)
 
 
 class VConv2d(nn.Conv2d):

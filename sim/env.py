@@ -15,7 +15,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import mujoco
 import mujoco_warp as mjw
 import numpy as np
 import torch
@@ -32,6 +31,7 @@ from sim.scene import (
     SceneConfig,
     build_model,
 )
+from sim.tasks import quat_to_mat
 
 PRE_HEIGHT = 0.10
 """Height of the pre-grasp / pre-place pose above the target [m]."""
@@ -235,7 +235,8 @@ class BatchedEnv:
             self._ray_geom = wp.zeros((nworld, 9), dtype=int)
             self._ray_normal = wp.zeros((nworld, 9), dtype=wp.vec3)
         self._graph = None
-        self._record: torch.Tensor | None = None
+        self._record: list[torch.Tensor] | None = None
+        """qpos of every physics step while recording (see :meth:`start_recording`)."""
         self.qpos = wp.to_torch(self.data.qpos)
         self.qvel = wp.to_torch(self.data.qvel)
         self.ctrl = wp.to_torch(self.data.ctrl)
@@ -369,7 +370,7 @@ class BatchedEnv:
         o = held_obj[w]
         corners = np.stack(np.meshgrid([-1, 1], [-1, 1], [-1, 1]), -1).reshape(8, 3)
         local = corners[None] * self.sizes[o][:, None, :] / 2
-        rot = _quat_to_mat(quat[w, o])
+        rot = quat_to_mat(quat[w, o])
         lowest = pos[w, o, 2] + np.einsum("nij,nkj->nki", rot, local)[..., 2].min(axis=1)
         out[w] = tcp[w, 2] - lowest
         return out
@@ -441,7 +442,7 @@ class BatchedEnv:
             wp.launch(_track_peak, dim=self.nworld, inputs=[self.data.nefc, self.data.nacon],
                       outputs=[self._peak])
             if self._record is not None:
-                self._record_step()
+                self._record.append(self.qpos.clone())
             wp.launch(_tick, dim=1, inputs=[self._t])
 
     def _run_schedule(self) -> None:
@@ -494,18 +495,15 @@ class BatchedEnv:
 
     # -------------------------------------------------------------- recording
     def start_recording(self) -> None:
-        """Record qpos of every world at every physics step until :meth:`stop_recording`."""
-        self._record_buf: list[torch.Tensor] = []
-        self._record = torch.empty(0)
+        """Record qpos of every world at every physics step until :meth:`stop_recording`.
 
-    def _record_step(self) -> None:
-        self._record_buf.append(self.qpos.clone())
+        Recording runs the primitive step by step (no CUDA graph) to copy each step's state.
+        """
+        self._record = []
 
     def stop_recording(self) -> np.ndarray:
         """Recorded qpos, shape (steps, nworld, nq) float64."""
-        buf = self._record_buf
-        self._record = None
-        self._record_buf = []
+        buf, self._record = self._record or [], None
         if not buf:
             return np.zeros((0, self.nworld, self.mj_model.nq))
         return torch.stack(buf).double().cpu().numpy()
@@ -523,23 +521,4 @@ class BatchedEnv:
         return spec.to_xml()
 
 
-def _quat_to_mat(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], axis=-1).reshape(*q.shape[:-1], 3, 3)
-
-
-def mujoco_data_for_world(env: BatchedEnv, world: int) -> mujoco.MjData:
-    """A MuJoCo C ``MjData`` holding one world's current state (for rendering and checks)."""
-    d = mujoco.MjData(env.mj_model)
-    d.qpos[:] = env.world_qpos()[world]
-    d.ctrl[:] = env.ctrl[world].double().cpu().numpy()
-    mujoco.mj_forward(env.mj_model, d)
-    return d
-
-
-__all__ = ["BatchedEnv", "EnvConfig", "Schedule", "StepResult", "default_config",
-           "mujoco_data_for_world"]
+__all__ = ["BatchedEnv", "EnvConfig", "Schedule", "StepResult", "default_config"]

@@ -72,7 +72,7 @@ class CameraConfig:
     name: str
     pos: tuple[float, float, float]
     target: tuple[float, float, float] = (WORKSPACE_CENTER[0], WORKSPACE_CENTER[1], 0.02)
-    fovy: float = 30.0
+    fovy: float = 42.0
 
 
 @dataclass

@@ -25,7 +25,7 @@ from typing import Protocol
 import numpy as np
 
 from sim.blocks import WORKSPACE_X, WORKSPACE_Y
-from sim.tasks import Task, half_sizes, upright, world_half_extents
+from sim.tasks import CONTACT_GAP, TABLE_GAP, Task, half_sizes, upright, world_half_extents
 
 WS_LO = np.array([WORKSPACE_X[0], WORKSPACE_Y[0]])
 WS_HI = np.array([WORKSPACE_X[1], WORKSPACE_Y[1]])
@@ -43,8 +43,6 @@ PLAN_MATCH_XY = 0.003
 """When choosing a site, an object counts as already in place only this close to its target."""
 IN_PLACE_Z = 0.01
 GRID_STEP = 0.01
-TABLE_GAP = 0.005
-CONTACT_GAP = 0.005
 
 
 class Policy(Protocol):

@@ -37,6 +37,14 @@ def test_rollout_writes_summary_pictures_and_replayable_states(tmp_path):
     heights = sorted(data.xpos[model.body(f"obj{k}").id][2] for k in range(6))
     assert heights[-1] > 0.09  # the top of a 4-stack stands at ~10.5 cm
 
+    # The same seed on the CPU gives the same episode, step for step.
+    again = tmp_path / "again"
+    proc = _fwm("sim", "rollout", "--env", "cubes", "--task", "stack4", "--policy", "optimal",
+                "--episodes", "1", "--worlds", "1", "--out", str(again), "--save-states",
+                "--images", "0")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    np.testing.assert_array_equal(np.load(again / "states" / "episode_00000.npz")["qpos"], qpos)
+
 
 @pytest.mark.parametrize(
     ("args", "needle"),

@@ -174,9 +174,7 @@ class OptimalExpert:
         self._dy[~now] = 0.0
 
     def _blockers(self, targets, pos, he, exclude):
-        """(C, P, N) bool: object n intrudes into part p's (expanded) target volume or lies under
-        it (an object under an overhang, e.g. beside the cubes a brick spans, would be disturbed
-        when it is picked later)."""
+        """(C, P, N) bool: object n intrudes into part p's (expanded) target volume."""
         t = targets[..., None, :]  # (C, P, 1, 3)
         half = self._part_half.copy()
         half[:, :2] += CLEAR_XY
@@ -184,8 +182,9 @@ class OptimalExpert:
         o = pos[None, None, :, :]
         oh = he[None, None, :, :]
         xy = np.all(np.abs(t[..., :2] - o[..., :2]) < h[..., :2] + oh[..., :2], axis=-1)
+        part_bottom = t[..., 2] - h[..., 2]
         part_top = t[..., 2] + h[..., 2]
-        z = o[..., 2] - oh[..., 2] < part_top
+        z = (o[..., 2] + oh[..., 2] > part_bottom + 0.003) & (o[..., 2] - oh[..., 2] < part_top)
         return xy & z & ~exclude
 
     def _match(self, targets, pos, up, held, tol=IN_PLACE_XY):

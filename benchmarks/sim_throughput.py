@@ -47,16 +47,18 @@ def bench_mujoco(nworld: int, primitives: int) -> dict:
     """The same scene and control sequence in plain MuJoCo via ``mujoco.rollout`` (all threads)."""
     env = BatchedEnv(EnvConfig(env="cubes", nworld=1, device="cpu", seed=0))
     pos, _ = env.object_poses()
+    qpos0 = env.world_qpos()[0]
     env.start_recording()
     env.step(pos[:, 0, :2])
     env.stop_recording()
     model = env.mj_model
     nstep = env.config.schedule.total
-    ctrl_seq = _ctrl_sequence(env, nstep)
+    ctrl_seq = env.recorded_ctrl[:, 0]
     data = [mujoco.MjData(model) for _ in range(os.cpu_count() or 1)]
     state0 = np.zeros((nworld, mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS)))
     d = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, d, 0)
+    d.qpos[:] = qpos0  # the MJWarp world's start: same blocks, same pick
     mujoco.mj_forward(model, d)
     mujoco.mj_getState(model, d, state0[0], mujoco.mjtState.mjSTATE_FULLPHYSICS)
     state0[:] = state0[0]
@@ -71,25 +73,6 @@ def bench_mujoco(nworld: int, primitives: int) -> dict:
     sec = float(np.median(times))
     return dict(nworld=nworld, seconds_per_primitive=sec, primitives_per_s=nworld / sec,
                 world_steps_per_s=nworld * nstep / sec, threads=len(data))
-
-
-def _ctrl_sequence(env: BatchedEnv, nstep: int) -> np.ndarray:
-    """Replay the primitive's waypoint schedule on the host to get its per-step ctrl."""
-    keys = env._keys.numpy()[0].astype(np.float64)
-    seg_end = np.cumsum(env.config.schedule.segments())
-    ff = env._ff_gain.numpy()
-    dt = env.mj_model.opt.timestep
-    out = np.zeros((nstep, env.mj_model.nu))
-    for t in range(nstep):
-        k = int(np.searchsorted(seg_end, t, side="right"))
-        start = 0 if k == 0 else seg_end[k - 1]
-        length = max(seg_end[k] - start, 1)
-        s = np.clip((t + 1 - start) / length, 0, 1)
-        u = s * s * (3 - 2 * s)
-        du = 6 * s * (1 - s) / (length * dt)
-        delta = keys[k + 1] - keys[k]
-        out[t] = keys[k] + u * delta + ff * du * delta
-    return out
 
 
 def main() -> None:

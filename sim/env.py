@@ -236,7 +236,9 @@ class BatchedEnv:
             self._ray_normal = wp.zeros((nworld, 9), dtype=wp.vec3)
         self._graph = None
         self._record: list[torch.Tensor] | None = None
-        """qpos of every physics step while recording (see :meth:`start_recording`)."""
+        """qpos and ctrl of every physics step while recording (see :meth:`start_recording`)."""
+        self.recorded_ctrl = np.zeros((0, config.nworld, self.mj_model.nu))
+        """ctrl of every physics step of the last recording, (steps, nworld, nu)."""
         self.qpos = wp.to_torch(self.data.qpos)
         self.qvel = wp.to_torch(self.data.qvel)
         self.ctrl = wp.to_torch(self.data.ctrl)
@@ -442,7 +444,7 @@ class BatchedEnv:
             wp.launch(_track_peak, dim=self.nworld, inputs=[self.data.nefc, self.data.nacon],
                       outputs=[self._peak])
             if self._record is not None:
-                self._record.append(self.qpos.clone())
+                self._record.append(torch.cat([self.qpos, self.ctrl], dim=1))
             wp.launch(_tick, dim=1, inputs=[self._t])
 
     def _run_schedule(self) -> None:
@@ -502,11 +504,13 @@ class BatchedEnv:
         self._record = []
 
     def stop_recording(self) -> np.ndarray:
-        """Recorded qpos, shape (steps, nworld, nq) float64."""
+        """Recorded qpos, shape (steps, nworld, nq) float64; the ctrl goes to ``recorded_ctrl``."""
         buf, self._record = self._record or [], None
-        if not buf:
-            return np.zeros((0, self.nworld, self.mj_model.nq))
-        return torch.stack(buf).double().cpu().numpy()
+        nq = self.mj_model.nq
+        rec = torch.stack(buf).double().cpu().numpy() if buf else \
+            np.zeros((0, self.nworld, nq + self.mj_model.nu))
+        self.recorded_ctrl = rec[..., nq:]
+        return rec[..., :nq]
 
     def world_qpos(self) -> np.ndarray:
         """Current qpos of all worlds, (nworld, nq)."""

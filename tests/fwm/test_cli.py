@@ -12,7 +12,7 @@ import pytest
 
 
 def _fwm(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "fwm.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "fwm", *args], capture_output=True,
                           text=True, timeout=900)
 
 

@@ -1,0 +1,1 @@
+"""Command groups of the ``fwm`` CLI, one module each (see :mod:`fwm.cli`)."""

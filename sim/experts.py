@@ -43,6 +43,13 @@ PLAN_MATCH_XY = 0.003
 """When choosing a site, an object counts as already in place only this close to its target."""
 IN_PLACE_Z = 0.01
 GRID_STEP = 0.01
+PAD_ZONE_X = (0.03, 0.035)
+"""Where the open hand's finger pads descend, as |x| offsets from the pick point [m]
+(a 6 cm opening between 0.5 cm thick pads, closing along x); see :mod:`sim.scene`."""
+PAD_ZONE_Y = 0.01
+"""Half width of a pad along y [m]."""
+PAD_MARGIN = 0.005
+"""Gap kept between a descending pad and a planned block [m]."""
 
 
 class Policy(Protocol):
@@ -95,8 +102,9 @@ class OptimalExpert:
     the right kind lying on the table (an *anchor*) plus a 1 cm grid of free sites, each under the
     four mirror images of the layout; a site is valid if its footprint is at least
     ``SITE_MARGIN`` inside the workspace and no other object is within ``CLEAR_XY`` of a planned
-    block. The valid site with the most parts already in place wins (ties broken by ``rng``); if
-    no site is free, the one with the fewest blocking objects, which are then cleared away.
+    block. The valid site with the most parts already in place, less one for every object whose
+    pick would bring an open finger pad down onto a planned block, wins (ties broken by ``rng``);
+    if no site is free, the one with the fewest blocking objects, which are then cleared away.
 
     While building, a part's target follows the actual positions of its (placed) supports and is
     pushed clear of placed neighbours that would overlap it; a part is in place within
@@ -187,6 +195,22 @@ class OptimalExpert:
         z = (o[..., 2] + oh[..., 2] > part_bottom + 0.003) & (o[..., 2] - oh[..., 2] < part_top)
         return xy & z & ~exclude
 
+    def _pad_conflicts(self, targets, pos, exclude):
+        """(C, N) bool: picking object n would bring a finger pad down onto a planned block.
+
+        A pick descends to the object with both pads open beside it along x; a planned block
+        (in particular a raised, overhanging one such as a brick on two cubes) in a pad's path
+        would be struck and could be knocked off. Sites with such objects are avoided.
+        """
+        t = targets[..., None, :2]  # (C, P, 1, 2)
+        half = self._part_half[None, :, None, :2] + PAD_MARGIN
+        o = pos[None, None, :, :2]
+        dx = np.abs(t[..., 0] - o[..., 0])
+        dy = np.abs(t[..., 1] - o[..., 1])
+        hit_x = (dx + half[..., 0] > PAD_ZONE_X[0]) & (dx - half[..., 0] < PAD_ZONE_X[1])
+        hit_y = dy < half[..., 1] + PAD_ZONE_Y
+        return (hit_x & hit_y & ~exclude).any(axis=1)
+
     def _match(self, targets, pos, up, held, tol=IN_PLACE_XY):
         """(C, P, N) bool: object n sits in place as part p."""
         d = targets[..., None, :] - pos[None, None, :, :]
@@ -227,7 +251,8 @@ class OptimalExpert:
         n_in_place = match.any(axis=2).sum(axis=1)
         block = self._blockers(targets, pos, he, (in_place_obj | held[None])[:, None, :])
         n_block = block.any(axis=1).sum(axis=1)
-        score = n_in_place - 100 * n_block
+        n_pad = self._pad_conflicts(targets, pos, (in_place_obj | held[None])[:, None, :]).sum(1)
+        score = n_in_place - 100 * n_block - n_pad
         best = np.flatnonzero(score == score.max())
         c = int(self.rng.choice(best))
         tgt = targets[c]
@@ -309,13 +334,16 @@ class OptimalExpert:
         o, oh = pos[others, :2], he[others, :2]
         gap = np.abs(g[:, None, :] - o[None]) - (obj_half[None, None, :2] + oh[None])
         clear_obj = gap.max(axis=-1).min(axis=-1, initial=1.0)  # Chebyshev gap to the nearest
-        if plan is not None:
+        if plan is not None:  # along x, also room for the pads when it is picked up again
+            need = np.array([max(AWAY_CLEAR, PAD_ZONE_X[1] + PAD_MARGIN - obj_half[0]),
+                             AWAY_CLEAR])
             t, th = plan.targets[:, :2], self._part_half[:, :2]
             gp = np.abs(g[:, None, :] - t[None]) - (obj_half[None, None, :2] + th[None])
-            clear_site = gp.max(axis=-1).min(axis=-1)
+            clear_site = (gp - need).max(axis=-1).min(axis=-1)
         else:
             clear_site = np.full(len(g), 1.0)
-        free = (clear_obj >= AWAY_CLEAR) & (clear_site >= AWAY_CLEAR)
+        clear_obj = clear_obj - AWAY_CLEAR
+        free = (clear_obj >= 0) & (clear_site >= 0)
         if free.any():
             cand = np.flatnonzero(free)
             return g[int(self.rng.choice(cand))]

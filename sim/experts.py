@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
+import torch
 
 from sim.blocks import WORKSPACE_X, WORKSPACE_Y
 from sim.tasks import CONTACT_GAP, TABLE_GAP, Task, half_sizes, upright, world_half_extents
@@ -43,6 +44,8 @@ PLAN_MATCH_XY = 0.003
 """When choosing a site, an object counts as already in place only this close to its target."""
 IN_PLACE_Z = 0.01
 GRID_STEP = 0.01
+PLAN_BATCH_ELEMENTS = {"cpu": 2_000_000, "cuda": 32_000_000}
+"""Planning scores at most this many (world, site, part, object) combinations per batch."""
 PAD_ZONE_X = (0.03, 0.035)
 """Where the open hand's finger pads descend, as |x| offsets from the pick point [m]
 (a 6 cm opening between 0.5 cm thick pads, closing along x); see :mod:`sim.scene`."""
@@ -78,6 +81,41 @@ def _covered(pos: np.ndarray, he: np.ndarray, held: np.ndarray) -> np.ndarray:
     on = overlap & (np.abs(gap) <= CONTACT_GAP) & (d[..., 2] > 0) & ~held[:, None]
     np.fill_diagonal(on, False)
     return on.any(axis=0)
+
+
+def _near(t, o, tol):
+    """(…, P, N) bool: centre ``o`` (3, …, 1, N) within ``tol`` of target ``t`` (3, …, P, 1) in
+    x-y and within ``IN_PLACE_Z`` in z. Coordinates come first (contiguous component planes);
+    works on numpy arrays and torch tensors alike."""
+    dx, dy = t[0] - o[0], t[1] - o[1]
+    return ((dx * dx + dy * dy) ** 0.5 <= tol) & (abs(t[2] - o[2]) <= IN_PLACE_Z)
+
+
+def _intrudes(t, half, o, oh):
+    """(…, P, N) bool: an object (centre ``o``, half extents ``oh``, (3, …, 1, N)) intrudes into
+    the volume of half size ``half`` (3, P, 1) around target ``t`` (3, …, P, 1). Works on numpy
+    arrays and torch tensors alike."""
+    xy = (abs(t[0] - o[0]) < half[0] + oh[0]) & (abs(t[1] - o[1]) < half[1] + oh[1])
+    part_bottom = t[2] - half[2]
+    part_top = t[2] + half[2]
+    return xy & (o[2] + oh[2] > part_bottom + 0.003) & (o[2] - oh[2] < part_top)
+
+
+def _pad_hits(t, half, o):
+    """(…, P, N) bool: picking the object at ``o`` (3, …, 1, N) brings an open finger pad down
+    onto the block of half size ``half`` (3, P, 1) at target ``t`` (3, …, P, 1). Works on numpy
+    arrays and torch tensors alike."""
+    hx, hy = half[0] + PAD_MARGIN, half[1] + PAD_MARGIN
+    dx = abs(t[0] - o[0])
+    hit_x = (dx + hx > PAD_ZONE_X[0]) & (dx - hx < PAD_ZONE_X[1])
+    return hit_x & (abs(t[1] - o[1]) < hy + PAD_ZONE_Y)
+
+
+def _planes(x, axis: int):
+    """Move coordinate axis ``axis`` of ``x`` (numpy or torch) to the front, contiguous."""
+    if isinstance(x, torch.Tensor):
+        return torch.movedim(x, axis, 0).contiguous()
+    return np.ascontiguousarray(np.moveaxis(x, axis, 0))
 
 
 @dataclass
@@ -116,9 +154,14 @@ class OptimalExpert:
     else, put it down at a free spot away from the site; with the hand empty, pick whatever
     occupies the next target, else the next part's object. Once every part is in place it picks
     at an empty spot (a no-op).
+
+    The candidate sites of all worlds that (re)plan in a step are scored together with torch on
+    ``device`` (the env's device: thousands of worlds' sites at once on a GPU); the choice among
+    the best sites and everything else runs per world in numpy, in world order.
     """
 
-    def __init__(self, task: Task, kinds, nworld: int, rng: np.random.Generator):
+    def __init__(self, task: Task, kinds, nworld: int, rng: np.random.Generator,
+                 device: str | torch.device = "cpu"):
         self.task = task
         self.kinds = tuple(kinds)
         self.nworld = int(nworld)
@@ -135,6 +178,19 @@ class OptimalExpert:
         gx = np.arange(WS_LO[0], WS_HI[0] + 1e-9, GRID_STEP)
         gy = np.arange(WS_LO[1], WS_HI[1] + 1e-9, GRID_STEP)
         self._grid = np.stack(np.meshgrid(gx, gy, indexing="ij"), -1).reshape(-1, 2)
+        # Grid sites under each mirror image, kept where the footprint fits the workspace.
+        sites = np.repeat(self._grid, len(flips), axis=0)
+        gflips = np.tile(flips, (len(self._grid), 1))
+        keep = self._inside(self._layout(sites, gflips))
+        self._grid_sites, self._grid_flips = sites[keep], gflips[keep]
+        self._grid_targets = self._layout(self._grid_sites, self._grid_flips)
+        self.device = torch.device(device)
+        """Where site candidates are scored (many worlds and sites at once)."""
+        t = {"dtype": torch.float64, "device": self.device}
+        self._part_half_t = torch.as_tensor(self._part_half, **t)
+        self._kind_match = self._part_kind[:, None] == self._kind[None, :]
+        self._kind_match_t = torch.as_tensor(self._kind_match, device=self.device)
+        self._grid_targets_t = torch.as_tensor(self._grid_targets, **t)
         self.plans: list[_Plan | None] = [None] * self.nworld
         self._prev_pos = np.zeros((self.nworld, self.nobj, 3))
         self._prev_held = np.zeros((self.nworld, self.nobj), dtype=bool)
@@ -160,9 +216,21 @@ class OptimalExpert:
         he = world_half_extents(self.kinds, quat)
         up = upright(self.kinds, quat)
         self._update_dy(pos, held)
+        # Worlds without a plan, or whose placed part moved, plan now: their sites are scored
+        # together (the expensive part), then each world acts in turn as before.
+        tracked, replan = {}, []
+        for w in range(self.nworld):
+            plan = self.plans[w]
+            if plan is not None:
+                tracked[w] = self._track(plan, pos[w], he[w], up[w], held[w])
+                if not np.any(plan.placed & ~tracked[w][1]):
+                    continue
+            replan.append(w)
+        scored = self._score_sites(replan, pos, he, up, held)
         out = np.empty((self.nworld, 2))
         for w in range(self.nworld):
-            out[w] = self._act_one(w, pos[w], he[w], up[w], held[w])
+            out[w] = self._act_one(w, pos[w], he[w], up[w], held[w], scored.get(w),
+                                   tracked.get(w))
         out = np.clip(out, WS_LO, WS_HI)
         self._prev_pos = pos.copy()
         self._prev_held = held.copy()
@@ -183,44 +251,35 @@ class OptimalExpert:
 
     def _blockers(self, targets, pos, he, exclude):
         """(C, P, N) bool: object n intrudes into part p's (expanded) target volume."""
-        t = targets[..., None, :]  # (C, P, 1, 3)
         half = self._part_half.copy()
         half[:, :2] += CLEAR_XY
-        h = half[None, :, None, :]
-        o = pos[None, None, :, :]
-        oh = he[None, None, :, :]
-        xy = np.all(np.abs(t[..., :2] - o[..., :2]) < h[..., :2] + oh[..., :2], axis=-1)
-        part_bottom = t[..., 2] - h[..., 2]
-        part_top = t[..., 2] + h[..., 2]
-        z = (o[..., 2] + oh[..., 2] > part_bottom + 0.003) & (o[..., 2] - oh[..., 2] < part_top)
-        return xy & z & ~exclude
-
-    def _pad_conflicts(self, targets, pos, exclude):
-        """(C, N) bool: picking object n would bring a finger pad down onto a planned block.
-
-        A pick descends to the object with both pads open beside it along x; a planned block
-        (in particular a raised, overhanging one such as a brick on two cubes) in a pad's path
-        would be struck and could be knocked off. Sites with such objects are avoided.
-        """
-        t = targets[..., None, :2]  # (C, P, 1, 2)
-        half = self._part_half[None, :, None, :2] + PAD_MARGIN
-        o = pos[None, None, :, :2]
-        dx = np.abs(t[..., 0] - o[..., 0])
-        dy = np.abs(t[..., 1] - o[..., 1])
-        hit_x = (dx + half[..., 0] > PAD_ZONE_X[0]) & (dx - half[..., 0] < PAD_ZONE_X[1])
-        hit_y = dy < half[..., 1] + PAD_ZONE_Y
-        return (hit_x & hit_y & ~exclude).any(axis=1)
+        return _intrudes(_planes(targets[..., None, :], -1), _planes(half[:, None, :], -1),
+                         _planes(pos[None, None], -1), _planes(he[None, None], -1)) & ~exclude
 
     def _match(self, targets, pos, up, held, tol=IN_PLACE_XY):
         """(C, P, N) bool: object n sits in place as part p."""
-        d = targets[..., None, :] - pos[None, None, :, :]
-        ok = (np.linalg.norm(d[..., :2], axis=-1) <= tol) & (np.abs(d[..., 2]) <= IN_PLACE_Z)
-        kind = self._part_kind[:, None] == self._kind[None, :]
-        return ok & kind[None] & (up & ~held)[None, None, :]
+        ok = _near(_planes(targets[..., None, :], -1), _planes(pos[None, None], -1), tol)
+        return ok & self._kind_match[None] & (up & ~held)[None, None, :]
 
-    def _plan(self, w, pos, he, up, held) -> _Plan:
-        task = self.task
-        off = np.array([p.offset for p in task.parts])  # (P, 3)
+    def _layout(self, sites, flips):
+        """Target centres (C, P, 3) of the parts for sites (C, 2) under mirror ``flips``."""
+        off = np.array([p.offset for p in self.task.parts])  # (P, 3)
+        targets = np.empty((len(sites), self.task.nparts, 3))
+        targets[..., :2] = sites[:, None, :] + flips[:, None, :] * off[None, :, :2]
+        targets[..., 2] = off[None, :, 2]
+        return targets
+
+    def _inside(self, targets):
+        """(C,) bool: every part's footprint is at least ``SITE_MARGIN`` inside the workspace."""
+        lo = targets[..., :2] - self._part_half[None, :, :2]
+        hi = targets[..., :2] + self._part_half[None, :, :2]
+        return np.all(lo >= WS_LO + SITE_MARGIN, axis=(1, 2)) & np.all(
+            hi <= WS_HI - SITE_MARGIN, axis=(1, 2))
+
+    def _anchor_sites(self, pos, he, up, held):
+        """Sites (A, 2), flips (A, 2) and targets (A, P, 3) that put a bottom-level part onto an
+        upright, uncovered object of its kind lying on the table, inside the workspace."""
+        off = np.array([p.offset for p in self.task.parts])
         covered = _covered(pos, he, held)
         on_table = np.abs(pos[:, 2] - he[:, 2]) <= TABLE_GAP
         sites, flips = [], []
@@ -230,36 +289,70 @@ class OptimalExpert:
                 for f in self._flips:
                     sites.append(pos[n, :2] - f * off[p, :2])
                     flips.append(f)
-        grid = self._grid
-        sites = np.concatenate(
-            [np.array(sites).reshape(-1, 2), np.repeat(grid, len(self._flips), axis=0)]
-        )
-        flips = np.concatenate(
-            [np.array(flips).reshape(-1, 2), np.tile(self._flips, (len(grid), 1))]
-        )
-        targets = np.empty((len(sites), task.nparts, 3))
-        targets[..., :2] = sites[:, None, :] + flips[:, None, :] * off[None, :, :2]
-        targets[..., 2] = off[None, :, 2]
-        lo = targets[..., :2] - self._part_half[None, :, :2]
-        hi = targets[..., :2] + self._part_half[None, :, :2]
-        inside = np.all(lo >= WS_LO + SITE_MARGIN, axis=(1, 2)) & np.all(
-            hi <= WS_HI - SITE_MARGIN, axis=(1, 2)
-        )
-        sites, flips, targets = sites[inside], flips[inside], targets[inside]
-        match = self._match(targets, pos, up, held, PLAN_MATCH_XY)  # (C, P, N)
-        in_place_obj = match.any(axis=1)  # (C, N)
-        n_in_place = match.any(axis=2).sum(axis=1)
-        block = self._blockers(targets, pos, he, (in_place_obj | held[None])[:, None, :])
-        n_block = block.any(axis=1).sum(axis=1)
-        n_pad = self._pad_conflicts(targets, pos, (in_place_obj | held[None])[:, None, :]).sum(1)
-        score = n_in_place - 100 * n_block - n_pad
+        sites, flips = np.array(sites).reshape(-1, 2), np.array(flips).reshape(-1, 2)
+        targets = self._layout(sites, flips)
+        keep = self._inside(targets)
+        return sites[keep], flips[keep], targets[keep]
+
+    def _score_sites(self, worlds, pos, he, up, held) -> dict[int, tuple]:
+        """Candidate sites of the given worlds and their scores, all worlds scored at once on
+        ``self.device``: world -> (sites, flips, targets, score), candidates in the order anchor
+        sites then grid sites. Score = parts in place - 100 x blocking objects - objects whose
+        pick would bring a finger pad down onto a planned block (a raised, overhanging one
+        such as a brick on two cubes would be knocked off)."""
+        out: dict[int, tuple] = {}
+        anchors = {w: self._anchor_sites(pos[w], he[w], up[w], held[w]) for w in worlds}
+        p, n = self.task.nparts, self.nobj
+        ncand = len(self._grid_sites) + max((len(a[0]) for a in anchors.values()), default=0)
+        per_batch = max(1, PLAN_BATCH_ELEMENTS[self.device.type] // (ncand * p * n))
+        t = {"dtype": torch.float64, "device": self.device}
+        block_half = self._part_half_t.clone()
+        block_half[:, :2] += torch.as_tensor(CLEAR_XY, **t)
+        block_half, half = _planes(block_half[:, None, :], -1), \
+            _planes(self._part_half_t[:, None, :], -1)  # (3, P, 1)
+        for lo in range(0, len(worlds), per_batch):
+            ws = worlds[lo: lo + per_batch]
+            na = max(len(anchors[w][0]) for w in ws)
+            tgt = self._grid_targets_t.expand(len(ws), -1, -1, -1)
+            if na:
+                a = torch.zeros((len(ws), na, p, 3), **t)
+                for i, w in enumerate(ws):
+                    a[i, : len(anchors[w][2])] = torch.as_tensor(anchors[w][2], **t)
+                tgt = torch.cat([a, tgt], dim=1)
+            o = _planes(torch.as_tensor(pos[ws], **t)[:, None, None], -1)  # (3, B, 1, 1, N)
+            oh = _planes(torch.as_tensor(he[ws], **t)[:, None, None], -1)
+            hw = torch.as_tensor(held[ws], device=self.device)
+            free = torch.as_tensor(up[ws], device=self.device) & ~hw
+            tt = _planes(tgt[..., None, :], -1)  # (3, B, C, P, 1)
+            match = _near(tt, o, PLAN_MATCH_XY) & self._kind_match_t & free[:, None, None, :]
+            in_place_obj = match.any(dim=2)  # (B, C, N)
+            n_in_place = match.any(dim=3).sum(dim=2)
+            excl = (in_place_obj | hw[:, None, :])[:, :, None, :]  # (B, C, 1, N)
+            n_block = (_intrudes(tt, block_half, o, oh) & ~excl).any(dim=2).sum(dim=2)
+            n_pad = (_pad_hits(tt, half, o) & ~excl).any(dim=2).sum(dim=2)
+            score = (n_in_place - 100 * n_block - n_pad).cpu().numpy()
+            for i, w in enumerate(ws):
+                sa, fa, ta = anchors[w]
+                keep = np.r_[np.arange(len(sa)), na + np.arange(len(self._grid_sites))]
+                out[w] = (np.concatenate([sa, self._grid_sites]),
+                          np.concatenate([fa, self._grid_flips]),
+                          np.concatenate([ta, self._grid_targets]), score[i, keep])
+        return out
+
+    def _plan(self, w, pos, he, up, held, scored) -> _Plan:
+        """A plan for world ``w`` from its scored sites (see :meth:`_score_sites`): the best
+        site (ties broken by ``rng``) and an object slot for every part."""
+        task = self.task
+        covered = _covered(pos, he, held)
+        sites, flips, targets, score = scored
         best = np.flatnonzero(score == score.max())
         c = int(self.rng.choice(best))
         tgt = targets[c]
+        match = self._match(tgt[None], pos, up, held, PLAN_MATCH_XY)[0]  # (P, N)
         slots = -np.ones(task.nparts, dtype=np.int64)
         used = np.zeros(self.nobj, dtype=bool)
         for p in range(task.nparts):
-            hit = np.flatnonzero(match[c, p])
+            hit = np.flatnonzero(match[p])
             if hit.size:
                 slots[p] = hit[0]
                 used[hit[0]] = True
@@ -349,14 +442,15 @@ class OptimalExpert:
             return g[int(self.rng.choice(cand))]
         return g[int(np.argmax(np.minimum(clear_obj, clear_site)))]
 
-    def _act_one(self, w, pos, he, up, held) -> np.ndarray:
-        plan = self.plans[w]
-        if plan is None:
-            plan = self._plan(w, pos, he, up, held)
-        targets, in_place = self._track(plan, pos, he, up, held)
-        if np.any(plan.placed & ~in_place):
-            plan = self._plan(w, pos, he, up, held)
+    def _act_one(self, w, pos, he, up, held, scored, tracked) -> np.ndarray:
+        """World ``w``'s action; ``scored`` (its scored sites) when it must plan, else
+        ``tracked`` (its plan's targets and in-place flags)."""
+        if scored is not None:
+            plan = self._plan(w, pos, he, up, held, scored)
             targets, in_place = self._track(plan, pos, he, up, held)
+        else:
+            plan = self.plans[w]
+            targets, in_place = tracked
         plan.placed |= in_place
         self.plans[w] = plan
         todo = [int(p) for p in self._order if not in_place[p]]
@@ -444,6 +538,7 @@ class ShapesDataPolicy:
         rng: np.random.Generator,
         p_expert: float = 0.8,
         p_pick_object: float = 0.5,
+        device: str | torch.device = "cpu",
     ):
         self.task = task
         self.kinds = tuple(kinds)
@@ -451,7 +546,7 @@ class ShapesDataPolicy:
         self.rng = rng
         self.p_expert = p_expert
         self.p_pick_object = p_pick_object
-        self.expert = OptimalExpert(task, kinds, nworld, rng)
+        self.expert = OptimalExpert(task, kinds, nworld, rng, device)
 
     def reset(self, mask: np.ndarray | None = None) -> None:
         self.expert.reset(mask)
@@ -493,14 +588,18 @@ class RandomPolicy:
 POLICIES = ("optimal", "data", "random")
 
 
-def make_policy(name: str, task: Task, kinds, nworld: int, rng: np.random.Generator) -> Policy:
-    """Build a policy: 'optimal', 'data' (Cubes or Shapes flavour by ``task.env``), 'random'."""
+def make_policy(name: str, task: Task, kinds, nworld: int, rng: np.random.Generator,
+                device: str | torch.device = "cpu") -> Policy:
+    """Build a policy: 'optimal', 'data' (Cubes or Shapes flavour by ``task.env``), 'random'.
+
+    ``device`` is where the optimal expert scores candidate sites (the env's device scores
+    thousands of worlds' sites at once on a GPU)."""
     if name == "optimal":
-        return OptimalExpert(task, kinds, nworld, rng)
+        return OptimalExpert(task, kinds, nworld, rng, device)
     if name == "data":
         if task.env == "cubes":
             return CubesDataPolicy(task, kinds, nworld, rng)
-        return ShapesDataPolicy(task, kinds, nworld, rng)
+        return ShapesDataPolicy(task, kinds, nworld, rng, device=device)
     if name == "random":
         return RandomPolicy(task, kinds, nworld, rng)
     raise ValueError(f"unknown policy {name!r}; valid: {', '.join(POLICIES)}")

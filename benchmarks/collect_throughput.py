@@ -1,0 +1,137 @@
+"""End-to-end collection throughput against the number of worlds (``fwm collect`` in-process).
+
+For every ``--worlds`` value this runs a real collection — physics, rendering of the four
+cameras, factored crops, the data policy and goal checks, and the compressed shard writes — of
+``--transitions`` transitions into a scratch directory and reports transitions/s, rendered
+camera frames/s, bytes per transition, the GPU-memory high-water mark (torch's
+``max_memory_allocated`` plus Warp's mempool high-water mark, where CUDA is used) and the
+seconds spent per stage (physics, render, crops, policy, write, other) with the bottleneck
+named (``--profile`` adds a cProfile per world count). Before timing, ``--warmup-steps``
+primitives with the arm at home load the kernels and, on CUDA, capture the primitive's graph.
+Rows are printed as a table and the JSON file is rewritten after every row.
+
+    python benchmarks/collect_throughput.py --device cpu --worlds 4 16 --transitions 200 \\
+        --out r.json
+    python benchmarks/collect_throughput.py --device cuda --worlds 256 1024 4096 \\
+        --transitions 200000 --out r.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import json
+import platform
+import pstats
+import tempfile
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+import warp as wp
+
+from sim.collect import STAGES, CollectConfig, run_collection, simulator, validate
+
+
+def gpu_memory(device: str) -> dict[str, float] | None:
+    """High-water marks of torch and of Warp's mempool on ``device`` [MiB]; None on the CPU."""
+    if not device.startswith("cuda"):
+        return None
+    torch_mb = torch.cuda.max_memory_allocated(torch.device(device)) / 2**20
+    warp_mb = wp.get_mempool_used_mem_high(device) / 2**20 \
+        if wp.is_mempool_enabled(device) else 0.0
+    return dict(torch_mib=torch_mb, warp_mempool_mib=warp_mb, total_mib=torch_mb + warp_mb)
+
+
+def measure(cfg: CollectConfig, warmup_steps: int, profile: str | None = None) -> dict:
+    """One collection of ``cfg``; its throughput, stage times and memory (and, with
+    ``profile``, a cProfile of the collection written there, its top functions printed)."""
+    t0 = time.perf_counter()
+    env, observer = simulator(cfg, cfg.device)
+    home = np.tile([[0.5, 0.0]], (env.nworld, 1))
+    for _ in range(warmup_steps):
+        env.step(home, active=np.zeros(env.nworld, bool))
+        observer.observe()
+    setup = time.perf_counter() - t0
+    if cfg.device.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats(torch.device(cfg.device))
+    profiler = cProfile.Profile() if profile else None
+    if profiler:
+        profiler.enable()
+    summary = run_collection(cfg, progress=True)
+    if profiler:
+        profiler.disable()
+        profiler.dump_stats(profile)
+        pstats.Stats(profiler).sort_stats("tottime").print_stats(15)
+    seconds = summary["stage_seconds"]
+    busy = sum(seconds.values())
+    return dict(
+        worlds=cfg.worlds, transitions=summary["counts"]["transitions"],
+        episodes=summary["counts"]["episodes"], wall_s=summary["wall_time_s"],
+        setup_s=setup, transitions_per_s=summary["transitions_per_s"],
+        camera_frames_per_s=summary["camera_frames_per_s"],
+        bytes_per_transition=summary["bytes_per_transition"],
+        stage_seconds=seconds,
+        stage_share={k: v / busy for k, v in seconds.items()} if busy else {},
+        bottleneck=summary["bottleneck"], unstable_episodes=summary["unstable_episodes"],
+        stats=summary["stats"], gpu_memory=gpu_memory(cfg.device),
+    )
+
+
+def table(rows: list[dict]) -> str:
+    """The rows as a Markdown table."""
+    stages = (*STAGES, "other")
+    head = ("| worlds | transitions | wall s | transitions/s | camera frames/s | B/transition | "
+            + " | ".join(f"{s} %" for s in stages) + " | bottleneck | GPU MiB |")
+    lines = [head, "| " + " | ".join(["---:"] * (6 + len(stages)) + ["---", "---:"]) + " |"]
+    for r in rows:
+        share = [f"{100 * r['stage_share'].get(s, 0.0):.0f}" for s in stages]
+        mem = f"{r['gpu_memory']['total_mib']:.0f}" if r["gpu_memory"] else "-"
+        lines.append(f"| {r['worlds']} | {r['transitions']} | {r['wall_s']:.1f} | "
+                     f"{r['transitions_per_s']:.2f} | {r['camera_frames_per_s']:.1f} | "
+                     f"{r['bytes_per_transition']:.0f} | " + " | ".join(share)
+                     + f" | {r['bottleneck']} | {mem} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    """Parse arguments, run every world count, print the table, write the JSON."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    p.add_argument("--env", default="cubes")
+    p.add_argument("--split", default="train")
+    p.add_argument("--policy", default="data")
+    p.add_argument("--worlds", type=int, nargs="+", default=[4, 16])
+    p.add_argument("--transitions", type=int, default=200)
+    p.add_argument("--shard-transitions", type=int, help="default: automatic (see fwm collect)")
+    p.add_argument("--warmup-steps", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--keep", help="write the datasets under this directory (default: scratch)")
+    p.add_argument("--profile", help="write a cProfile of each collection to PREFIX-W.prof")
+    p.add_argument("--out", required=True, help="JSON results file")
+    args = p.parse_args()
+    wp.config.log_level = wp.LOG_WARNING
+    scratch = tempfile.TemporaryDirectory(prefix="collect-bench-")
+    root = Path(args.keep or scratch.name)
+    rows: list[dict] = []
+    meta = dict(device=args.device, host=platform.node(), date=time.strftime("%Y-%m-%d"),
+                gpu=torch.cuda.get_device_name(torch.device(args.device))
+                if args.device.startswith("cuda") else None,
+                torch=torch.__version__, warp=wp.config.version)
+    for worlds in args.worlds:
+        cfg = validate(CollectConfig(
+            env=args.env, split=args.split, policy=args.policy, transitions=args.transitions,
+            shard_size=args.shard_transitions, worlds=worlds, seed=args.seed,
+            device=args.device, out=str(root / f"worlds-{worlds}"), overwrite=True))
+        prof = f"{args.profile}-{worlds}.prof" if args.profile else None
+        rows.append(dict(measure(cfg, args.warmup_steps, prof), config=asdict(cfg)))
+        Path(args.out).write_text(json.dumps(dict(meta=meta, rows=rows), indent=2))
+        print(table(rows[-1:]).split("\n", 2)[-1], flush=True)
+    print(table(rows))
+    scratch.cleanup()
+
+
+if __name__ == "__main__":
+    main()

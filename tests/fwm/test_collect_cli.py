@@ -1,0 +1,121 @@
+"""``fwm collect`` end to end: usage errors, a killed collection resumed, Ray workers."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from sim.dataset import open_dataset
+
+EVAL_SET = ("--env", "shapes", "--split", "zero_shot", "--tasks", "1b1r", "--policy", "optimal",
+            "--episodes", "3", "--shard-episodes", "1", "--worlds", "2", "--seed", "5")
+"""Three one-episode shards of a two-action task: the cheapest real collection."""
+
+
+def _fwm(*args: str, timeout: int = 900) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "fwm", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def _shards(path: Path) -> list[tuple[int, str, int]]:
+    return [(s["index"], s["sha256"], s["frames"])
+            for s in json.loads((path / "manifest.json").read_text())["shards"]]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("collect") / "full"
+    proc = _fwm("collect", *EVAL_SET, "--out", str(out))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "3 episodes" in proc.stdout
+    return out
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (("--env", "blocks", "--transitions", "2"), "unknown env"),
+    (("--transitions", "2", "--tasks", "wall"), "not in the cubes train tasks"),
+    (("--examples", "2"), "--ranking"),
+    (("--ranking", "--transitions", "2"), "--examples"),
+    (("--transitions", "4", "--shard-episodes", "2"), "--shard-episodes"),
+    (("--policy", "optimal", "--transitions", "4"), "--episodes"),
+    (("--transitions", "2", "--workers", "0"), "workers"),
+    (("--transitions", "2", "--device", "cuda:7"), "cuda"),
+    (("--transitions", "2", "--resume", "--overwrite"), "not allowed with"),
+])
+def test_usage_errors(tmp_path, args, needle):
+    proc = _fwm("collect", *args, "--out", str(tmp_path / "o"), timeout=120)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert needle in proc.stderr and proc.stderr.count("\n") == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_existing_dataset_is_kept_unless_overwrite_or_resume(uninterrupted):
+    before = _shards(uninterrupted)
+    proc = _fwm("collect", *EVAL_SET, "--out", str(uninterrupted), timeout=120)
+    assert proc.returncode == 2 and "--overwrite" in proc.stderr
+    other = [a if a != "5" else "6" for a in EVAL_SET]
+    proc = _fwm("collect", *other, "--out", str(uninterrupted), "--resume", timeout=120)
+    assert proc.returncode == 2 and "config.seed" in proc.stderr
+    assert _shards(uninterrupted) == before
+    done = _fwm("collect", *EVAL_SET, "--out", str(uninterrupted), "--resume", timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert json.loads((uninterrupted / "summary.json").read_text())["shards"]["skipped"] == 3
+
+
+def test_killed_collection_resumes_to_the_same_dataset(uninterrupted, tmp_path):
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "fwm", "collect", *EVAL_SET, "--out",
+                             str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 600
+    while time.time() < deadline and proc.poll() is None:
+        if (out / "manifest.json").exists() and _shards(out):
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, "finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert 1 <= len(_shards(out)) < 3
+    resumed = _fwm("collect", *EVAL_SET, "--out", str(out), "--resume")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert _shards(out) == _shards(uninterrupted)
+    a, b = open_dataset(out), open_dataset(uninterrupted)
+    assert a.manifest["counts"] == b.manifest["counts"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["shards"]["skipped"] + summary["shards"]["this_run"] == 3
+
+
+def test_two_ray_workers_make_the_same_shards(uninterrupted, tmp_path):
+    out = tmp_path / "ray"
+    proc = _fwm("collect", *EVAL_SET, "--workers", "2", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["run"]["inline"] is False and summary["run"]["devices"] == ["cpu", "cpu"]
+    assert summary["run"]["cluster"]["embedded"] is True
+    assert open_dataset(out).manifest["counts"] == open_dataset(uninterrupted).manifest["counts"]
+    assert _shards(out) == _shards(uninterrupted)
+
+
+def test_ctrl_c_keeps_finished_shards_and_says_so(tmp_path):
+    out = tmp_path / "interrupted"
+    proc = subprocess.Popen([sys.executable, "-m", "fwm", "collect", *EVAL_SET, "--out",
+                             str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 600
+    while time.time() < deadline and proc.poll() is None:
+        if (out / "manifest.json").exists() and _shards(out):
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, "finished before it could be interrupted"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] is True
+    assert summary["shards"]["done"] == len(_shards(out)) >= 1
+    open_dataset(out)  # what was written is a valid dataset

@@ -1,0 +1,120 @@
+"""Collection in this process: shard plans, transition shards, evaluation sets, ranking sets."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from sim.collect import (
+    CollectConfig,
+    CollectError,
+    plan_shards,
+    run_collection,
+    shard_seeds,
+    validate,
+)
+from sim.dataset import open_dataset
+from sim.env import BatchedEnv, EnvConfig
+from sim.observation import FactoredObserver
+from sim.tasks import default_kinds, get_task, goal_reached
+
+
+def test_shards_have_fixed_sizes_and_seeds():
+    cfg = validate(CollectConfig(transitions=10, shard_size=4))
+    assert [(j.index, j.target) for j in plan_shards(cfg)] == [(0, 4), (1, 4), (2, 2)]
+    assert shard_seeds(0, 1, 3) == shard_seeds(0, 1, 3)
+    assert len({tuple(shard_seeds(0, i, 2)) for i in range(50)}) == 50
+    assert shard_seeds(1, 0, 2) != shard_seeds(0, 0, 2)
+    auto = validate(CollectConfig(transitions=10, worlds=1000))
+    assert auto.shard_size == 50_000
+
+
+@pytest.mark.parametrize(("kwargs", "needle"), [
+    (dict(), "exactly one size"),
+    (dict(transitions=5, episodes=5), "exactly one size"),
+    (dict(policy="optimal", transitions=5), "--episodes"),
+    (dict(kind="ranking", transitions=5), "--examples"),
+    (dict(transitions=5, tasks=("wall",)), "not in the cubes train tasks"),
+    (dict(transitions=5, env="blocks"), "unknown env"),
+    (dict(transitions=0), ">= 1"),
+    (dict(kind="ranking", examples=2, eps=(0.0,)), "eps"),
+    (dict(kind="ranking", examples=2, candidates=1), "candidates"),
+])
+def test_bad_configs_are_named(kwargs, needle):
+    with pytest.raises(ValueError, match=needle):
+        validate(CollectConfig(**kwargs))
+
+
+def test_transition_shard_holds_exact_count_of_recorded_frames(tmp_path):
+    cfg = CollectConfig(env="cubes", split="train", policy="data", transitions=3, worlds=2,
+                        seed=3, out=str(tmp_path / "d"))
+    summary = run_collection(cfg, progress=False)
+    ds = open_dataset(tmp_path / "d")
+    assert ds.num_transitions == 3 and summary["counts"]["transitions"] == 3
+    assert ds.tasks == ["stack4"] and ds.manifest["config"]["seed"] == 3
+    assert json.loads((tmp_path / "d" / "config.json").read_text())["transitions"] == 3
+    assert set(summary["stage_seconds"]) == {"physics", "render", "crops", "policy", "write",
+                                             "other"}
+    assert summary["bottleneck"] == "physics" and summary["transitions_per_s"] > 0
+    assert summary["stats"]["truncated_episodes"] == 1
+    f = ds.load_frames()
+    assert len(f) == 4 and f.done.tolist() == [False, False, False, True]
+    assert f.step.tolist() == [0, 1, 2, 3] and torch.isnan(f.action[-1]).all()
+    # is_place is what the hand held before the action; the first frame lies on the table.
+    assert f.action[:-1, 2].tolist() == f.in_hand[:-1].any(dim=1).float().tolist()
+    assert torch.allclose(f.positions[0, :, 2], torch.full((6,), 0.015), atol=1e-3)
+    # The first frame is the observation of a fresh env with the shard's seed.
+    env = BatchedEnv(EnvConfig(env="cubes", nworld=2, seed=shard_seeds(3, 0, 3)[0]))
+    state = FactoredObserver(env).observe()
+    pos = torch.as_tensor(env.object_poses()[0], dtype=torch.float32)
+    w = int(torch.argmin((pos - f.positions[0]).abs().flatten(1).max(1).values))
+    assert torch.allclose(pos[w], f.positions[0], atol=1e-6)
+    obs = f.observations(torch.tensor([0]))[0]
+    assert (obs - state.images[w]).abs().max() <= 1 / 510 + 1e-5
+    assert ds.preview(0) is not None
+
+
+def test_evaluation_set_keeps_goal_reaching_episodes(tmp_path):
+    cfg = CollectConfig(env="shapes", split="zero_shot", tasks=("1b1r",), policy="optimal",
+                        episodes=2, worlds=2, preview_frames=0, out=str(tmp_path / "e"))
+    summary = run_collection(cfg, progress=False)
+    f = open_dataset(tmp_path / "e").load_frames()
+    assert summary["counts"]["episodes"] == 2 and len(torch.unique(f.episode)) == 2
+    assert f.goal[f.done].all() and not f.goal[~f.done].any()
+    assert summary["stats"]["episodes_success"] == 2
+
+
+def test_ranking_set_perturbs_the_correct_sequence(tmp_path):
+    cfg = CollectConfig(env="shapes", split="zero_shot", tasks=("1b1r",), kind="ranking",
+                        policy="optimal", examples=1, eps=(0.05,), candidates=3,
+                        ranking_steps=2, worlds=4, out=str(tmp_path / "r"))
+    summary = run_collection(cfg, progress=False)
+    ds = open_dataset(tmp_path / "r")
+    assert ds.kind == "ranking" and summary["counts"]["examples"] == 1
+    raw = ds.read_shard(0)
+    actions = raw["actions"]
+    assert actions.shape == (1, 3, 2, 3) and raw["eps"].tolist() == [pytest.approx(0.05)]
+    assert actions[0, 0, :, 2].tolist() == [0.0, 1.0]  # pick, then place
+    moved = np.linalg.norm(actions[0, 1:, :, :2] - actions[0, :1, :, :2], axis=-1)
+    assert (moved <= 0.05 + 1e-6).all() and (moved > 0).all()
+    assert not raw["start_in_hand"].any()
+    task = get_task("shapes", "1b1r")
+    quat = np.zeros((1, 8, 4))
+    quat[..., 0] = 1.0
+    held = np.zeros((1, 8), bool)
+    kinds = default_kinds("shapes")
+    assert goal_reached(task, kinds, raw["goal_positions"].astype(float), quat, held)[0]
+    assert not goal_reached(task, kinds, raw["start_positions"].astype(float), quat, held)[0]
+    r = ds.load_ranking()
+    assert r.actions.shape == (1, 3, 2, 3) and r.actions[..., :2].abs().max() <= 1.0
+
+
+def test_resume_with_other_settings_is_refused(tmp_path):
+    out = tmp_path / "d"
+    out.mkdir()
+    (out / "stray.txt").write_text("x")
+    with pytest.raises(CollectError, match="not empty"):
+        run_collection(CollectConfig(transitions=2, out=str(out)), progress=False)

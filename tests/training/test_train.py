@@ -1,0 +1,253 @@
+"""The training loop on real collected data: vectorised = separate members, exact resume,
+checkpoint identity, TensorBoard summaries, the frozen-model heads, worker planning."""
+
+import copy
+import json
+import time
+
+import pytest
+import torch
+from collected import collected
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import training.train as train_module
+from cluster.runtime import WorkerSpec
+from sim.dataset import open_dataset
+from training.checkpoint import (
+    CheckpointError,
+    group_checkpoint_path,
+    load_checkpoint,
+    load_ensemble,
+)
+from training.ensemble import VectorizedEnsemble
+from training.evaluate import position_metrics
+from training.train import (
+    TrainConfig,
+    dataset_episode_of_transition,
+    member_seed,
+    plan_group_workers,
+    resolve_model_config,
+    resume_config,
+    split_groups,
+    split_transitions,
+    train,
+    train_group,
+)
+
+SMALL = {"latent_dim": 8, "hidden_dim": 32, "head_hidden": 16}
+TIGHT64 = {"rtol": 1e-9, "atol": 1e-10}
+
+
+@pytest.fixture(scope="session")
+def train_data(tmp_path_factory):
+    return collected(tmp_path_factory.getbasetemp() / "collected", "train")
+
+
+def _cfg(data, out, **kw) -> TrainConfig:
+    base = dict(data=str(data), out=str(out), ensemble=2, epochs=2, batch_size=16,
+                heads_epochs=1, model=SMALL, log_every=2, inline=True, progress=False,
+                val_fraction=0.2)
+    return TrainConfig(**{**base, **kw})
+
+
+def _group_members(cfg: TrainConfig, group: int = 0) -> list:
+    state = load_checkpoint(group_checkpoint_path(cfg.out, group))
+    model_cfg = resolve_model_config(cfg, 6)
+    ens = VectorizedEnsemble(model_cfg, state["seeds"]).to(getattr(torch, cfg.dtype))
+    ens.load_state_dict(state["model"])
+    return ens.members()
+
+
+def _steps_per_epoch(data, cfg: TrainConfig) -> int:
+    ep = dataset_episode_of_transition(open_dataset(data))
+    return len(split_transitions(ep, cfg.val_fraction, cfg.seed)[0]) // cfg.batch_size
+
+
+@pytest.fixture(scope="module")
+def trained_run(train_data, tmp_path_factory):
+    cfg = _cfg(train_data, tmp_path_factory.mktemp("run") / "run", heads_epochs=5)
+    summary = train(cfg)
+    return cfg, summary
+
+
+def test_vectorised_group_equals_separately_trained_members(train_data, tmp_path):
+    """Three members trained as one vectorised group end with the weights, Adam state,
+    BatchNorm statistics, heads and held-out numbers of three separately trained ones."""
+    cfg = _cfg(train_data, tmp_path / "group", ensemble=3, dtype="float64")
+    group = train_group(cfg, 0, [0, 1, 2])
+    assert group["seeds"] == [member_seed(0, m) for m in range(3)]
+    vectorised = _group_members(cfg)
+    for m in range(3):
+        single_cfg = _cfg(train_data, tmp_path / f"single{m}", ensemble=3, dtype="float64")
+        single = train_group(single_cfg, 0, [m])
+        (ref,) = _group_members(single_cfg)
+        got = vectorised[m].state_dict()
+        for name, value in ref.state_dict().items():
+            torch.testing.assert_close(got[name], value, msg=f"member {m}: {name}", **TIGHT64)
+        for key, value in single["last_eval"][0].items():
+            assert group["last_eval"][m][key] == pytest.approx(value, rel=1e-9), key
+    # and the members really differ from each other (own seeds, own shuffles)
+    assert not torch.equal(vectorised[0].state_dict()["encoder.cnn.conv1.weight"],
+                           vectorised[1].state_dict()["encoder.cnn.conv1.weight"])
+
+
+def test_interrupted_and_resumed_run_equals_uninterrupted(train_data, tmp_path, monkeypatch):
+    full_cfg = _cfg(train_data, tmp_path / "full", epochs=3)
+    train(full_cfg)
+    per_epoch = _steps_per_epoch(train_data, full_cfg)
+    assert per_epoch >= 3 and full_cfg.log_every == 2
+    real_step, calls = train_module.train_step, [0]
+
+    def ctrl_c_mid_epoch_2(*args, **kwargs):  # after epoch 2 logged its first scalars
+        calls[0] += 1
+        if calls[0] == per_epoch + 3:
+            raise KeyboardInterrupt
+        return real_step(*args, **kwargs)
+
+    monkeypatch.setattr(train_module, "train_step", ctrl_c_mid_epoch_2)
+    part = train(_cfg(train_data, tmp_path / "part", epochs=3))
+    assert part["interrupted"]
+    assert load_checkpoint(group_checkpoint_path(tmp_path / "part", 0))["epoch"] == 1
+    monkeypatch.setattr(train_module, "train_step", real_step)
+    # TensorBoard orders event files by their names, which start with the creation second:
+    # a real resume starts later anyway, one in this process must wait for the next second.
+    time.sleep(1.1)
+    resumed = train(resume_config(tmp_path / "part", progress=False))
+    assert not resumed["interrupted"]
+    a = load_checkpoint(group_checkpoint_path(tmp_path / "full", 0))
+    b = load_checkpoint(group_checkpoint_path(tmp_path / "part", 0))
+    assert (a["epoch"], a["heads_epoch"], a["step"]) == (b["epoch"], b["heads_epoch"], b["step"])
+    for name, value in a["model"].items():
+        assert torch.equal(b["model"][name], value), name
+    for sa, sb in zip(a["optimizer"]["state"].values(), b["optimizer"]["state"].values(),
+                      strict=True):
+        assert torch.equal(sa["exp_avg_sq"], sb["exp_avg_sq"])
+    assert a["history"] == b["history"]
+    # TensorBoard: the resumed run's events replace the lost partial epoch, no step twice
+    for m in range(2):
+        steps = [e.step for e in _events(tmp_path / "part", m).Scalars("losses/total")]
+        ref = [e.step for e in _events(tmp_path / "full", m).Scalars("losses/total")]
+        assert steps == ref
+
+
+def test_more_epochs_after_a_finished_run_equal_a_longer_run(train_data, tmp_path):
+    """Resuming a finished run with more epochs retrains the heads afterwards from scratch."""
+    train(_cfg(train_data, tmp_path / "long", epochs=2, ensemble=1))
+    train(_cfg(train_data, tmp_path / "short", epochs=1, ensemble=1))
+    train(resume_config(tmp_path / "short", epochs=2, progress=False))
+    a = load_checkpoint(group_checkpoint_path(tmp_path / "long", 0))
+    b = load_checkpoint(group_checkpoint_path(tmp_path / "short", 0))
+    assert (b["epoch"], b["heads_epoch"]) == (2, 1)
+    for name, value in a["model"].items():
+        assert torch.equal(b["model"][name], value), name
+
+
+def _events(run, member: int) -> EventAccumulator:
+    acc = EventAccumulator(str(run / "tensorboard" / f"member_{member:03d}"),
+                           size_guidance={"scalars": 0, "images": 0})
+    acc.Reload()
+    return acc
+
+
+def test_tensorboard_summaries_per_member(trained_run):
+    cfg, _ = trained_run
+    from pathlib import Path
+
+    for m in range(cfg.ensemble):
+        acc = _events(Path(cfg.out), m)
+        tags = acc.Tags()
+        for tag in ("losses/total", "losses/positive", "losses/negative", "losses/in_hand_bce",
+                    "losses/position_mse_cm2", "eval/loss", "eval/hits_at_1", "eval/mrr",
+                    "eval/position_rmse_cm", "eval/in_hand_accuracy", "charts/learning_rate",
+                    "charts/samples_per_s"):
+            assert tag in tags["scalars"], (m, tag)
+        assert acc.Scalars("charts/learning_rate")[0].value == pytest.approx(cfg.lr)
+        assert all(e.value > 0 for e in acc.Scalars("charts/samples_per_s"))
+        images = acc.Images("data/object_crops")
+        assert len(images) == cfg.epochs
+        assert images[0].width == 6 * 18 * 4 and images[0].height == 2 * 18 * 4
+
+
+def test_run_outputs_and_whole_ensemble_loading(trained_run):
+    cfg, summary = trained_run
+    from pathlib import Path
+
+    run = Path(cfg.out)
+    config = json.loads((run / "config.json").read_text())
+    assert config["latent_dim"] == 8 and config["model_config"]["hidden_dim"] == 32
+    assert config["groups"] == [[0, 1]] and config["member_seeds"] == [0, 1]
+    assert config["dataset"]["env"] == "cubes" and config["dataset"]["split"] == "train"
+    assert summary["latent_dim"] == 8 and not summary["interrupted"]
+    assert json.loads((run / "summary.json").read_text())["ensemble"] == 2
+    ens, _ = load_ensemble(run)
+    assert ens.num_members == 2 and not ens.training and ens.seeds == [0, 1]
+    ref = _group_members(cfg)
+    for name, value in ref[1].state_dict().items():
+        assert torch.equal(ens.member(1).state_dict()[name], value), name
+    # a run whose config asks for more epochs than its checkpoints hold is unfinished
+    config["train"]["epochs"] = 7
+    (run / "config.json").write_text(json.dumps(config))
+    try:
+        with pytest.raises(CheckpointError, match="unfinished.*epoch 2/7.*--resume"):
+            load_ensemble(run)
+    finally:
+        config["train"]["epochs"] = cfg.epochs
+        (run / "config.json").write_text(json.dumps(config))
+
+
+def test_heads_learn_positions_on_the_frozen_model(trained_run, train_data):
+    cfg, summary = trained_run
+    ens, _ = load_ensemble(cfg.out)
+    frames = open_dataset(train_data).load_frames()
+    trained = position_metrics(ens, frames)
+    untrained = copy.deepcopy(ens)
+    fresh = VectorizedEnsemble(ens.config, ens.seeds)  # the heads as initialised
+    untrained.net.position_decoder.load_state_dict(fresh.net.position_decoder.state_dict())
+    before = position_metrics(untrained.eval(), frames)
+    for m in range(2):
+        assert trained[m]["rmse_t0_cm"] < 0.7 * before[m]["rmse_t0_cm"]
+    # the held-out numbers of the heads phase are in the summary
+    last = summary["per_group"][0]["last_eval"]
+    assert all(0 < r["position_rmse_cm"] < 100 and 0 <= r["in_hand_accuracy"] <= 1
+               for r in last)
+
+
+def test_another_configuration_is_refused(trained_run):
+    cfg, _ = trained_run
+    with pytest.raises(CheckpointError, match="lr: checkpoint 5e-05 vs now 0.001"):
+        train_group(TrainConfig(**{**cfg.__dict__, "lr": 1e-3}), 0, [0, 1])
+    with pytest.raises(ValueError, match="cannot resume .* lr=0.001"):
+        resume_config(cfg.out, lr=1e-3)
+    resumed = resume_config(cfg.out, epochs=cfg.epochs + 1, workers=3)  # these may change
+    assert resumed.epochs == cfg.epochs + 1 and resumed.lr == cfg.lr and resumed.resume
+
+
+def test_batch_larger_than_the_data_is_refused(train_data, tmp_path):
+    with pytest.raises(ValueError, match="fewer than one batch of 4096"):
+        train(_cfg(train_data, tmp_path / "big", batch_size=4096))
+    assert not (tmp_path / "big").exists()
+
+
+def test_held_out_episodes_and_groups(train_data):
+    ep = dataset_episode_of_transition(open_dataset(train_data))
+    tr, val = split_transitions(ep, 0.2, seed=0)
+    assert len(tr) + len(val) == len(ep) and len(val) > 0
+    assert not set(ep[tr].tolist()) & set(ep[val].tolist())  # whole episodes
+    assert torch.equal(split_transitions(ep, 0.2, seed=0)[1], val)
+    assert len(split_transitions(ep, 0.0, seed=0)[1]) == 0
+    assert split_groups(20, 3) == [list(range(0, 7)), list(range(7, 14)), list(range(14, 20))]
+    assert split_groups(2, 5) == [[0], [1]]
+
+
+def test_worker_plans_share_gpus_in_fractions():
+    cfg = TrainConfig(device="cuda", workers=4)
+    specs = plan_group_workers(cfg, 4, {"CPU": 16.0, "GPU": 1.0})
+    assert [s.num_gpus for s in specs] == [0.25] * 4 and all(s.device == "cuda" for s in specs)
+    specs = plan_group_workers(TrainConfig(device="cuda", workers=2), 2, {"CPU": 16, "GPU": 2})
+    assert [s.num_gpus for s in specs] == [1.0, 1.0]
+    specs = plan_group_workers(TrainConfig(device="cuda", workers=3), 3, {"CPU": 16, "GPU": 2})
+    assert sum(s.num_gpus for s in specs) <= 2.0 and len(specs) == 3
+    cpu = plan_group_workers(TrainConfig(workers=4), 2, {"CPU": 16.0})  # 2 jobs: 2 workers
+    assert cpu == [WorkerSpec(0, 8.0, 0.0, "cpu"), WorkerSpec(1, 8.0, 0.0, "cpu")]
+    with pytest.raises(ValueError):
+        plan_group_workers(TrainConfig(workers=4), 4, {"CPU": 2.0})

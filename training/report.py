@@ -1,0 +1,238 @@
+"""``fwm report RUN...``: the paper's Table 2 and the Hits@1-vs-eps figure from evaluated runs.
+
+Each RUN is a training run evaluated by ``fwm evaluate`` (its ``metrics.json``; a path to a
+metrics file works too). Runs are grouped by environment and configuration label (the
+``--ablation`` of the run, named as in the paper). Every *member* of a run is one independently
+seeded model, so the seeds of a row are all members of all its runs (e.g. four runs of one
+member, or one run of four members); each cell is the mean and the 95 % Student-t confidence
+interval half-width over those seeds.
+
+Outputs in ``out``: ``table.md`` — per environment the paper's layout (Method | Training RMSE |
+Training Hits@1 | Zero-Shot RMSE | Zero-Shot Hits@1, RMSE being the trajectory RMSE t > 0),
+then a detailed table (RMSE at t = 0 and t > 0, Hits@1, MRR, the ensemble's Hits@1) and Hits@1
+per eps; ``table.json`` (the same numbers); ``hits_at_1_vs_eps.png`` — one row per environment,
+training tasks left, zero-shot tasks right, mean with a shaded 95 % band per configuration,
+drawn with OpenCV.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from training.metrics import mean_ci95
+
+SPLITS = (("train", "Training"), ("zero_shot", "Zero-Shot"))
+ROW_ORDER = ("fwm_ae", "fwm", "no_edge_actions", "one_gnn_layer", "no_rgb", "no_coordinates",
+             "no_factorization")
+"""Row order of Table 2 (baselines, ours, ablations)."""
+COLORS = ((40, 40, 200), (200, 90, 30), (40, 150, 40), (150, 40, 150), (0, 140, 220),
+          (120, 120, 120), (160, 160, 0))
+"""BGR line colours, one per configuration in :data:`ROW_ORDER`."""
+
+
+def load_metrics(paths: list[str | Path]) -> list[dict[str, Any]]:
+    """``metrics.json`` of every run (a run directory or a metrics file), each once."""
+    seen, out = set(), []
+    for p in paths:
+        p = Path(p)
+        f = p / "metrics.json" if p.is_dir() else p
+        if not f.is_file():
+            raise FileNotFoundError(f"{str(p)!r} has no metrics.json; run fwm evaluate first")
+        m = json.loads(f.read_text())
+        if m["run"] not in seen:
+            seen.add(m["run"])
+            out.append(m)
+    return out
+
+
+def aggregate(metrics: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """``{env: {ablation: {"label", "runs", "seeds", split: {metric: (mean, ci, n)}}}}``."""
+    pooled: dict[str, dict[str, dict[str, Any]]] = {}
+    for m in metrics:
+        row = pooled.setdefault(m["env"], {}).setdefault(
+            m["ablation"], {"label": m["label"], "runs": [], "seeds": 0, "values": {}})
+        row["runs"].append(m["run"])
+        row["seeds"] += m["members"]
+        for split, s in m["summary"].items():
+            vals = row["values"].setdefault(split, {})
+            for key in ("rmse_t0_cm", "rmse_traj_cm", "hits_at_1", "mrr", "ensemble_hits_at_1"):
+                vals.setdefault(key, []).extend(s.get(key, []))
+            for eps, v in s.get("hits_at_1_by_eps", {}).items():
+                vals.setdefault("by_eps", {}).setdefault(eps, []).extend(v)
+    out: dict[str, dict[str, Any]] = {}
+    for env, rows in pooled.items():
+        out[env] = {}
+        for abl, row in rows.items():
+            entry: dict[str, Any] = {"label": row["label"], "runs": row["runs"],
+                                     "seeds": row["seeds"]}
+            for split, vals in row["values"].items():
+                cell = {k: _stat(v) for k, v in vals.items() if k != "by_eps"}
+                cell["by_eps"] = {e: _stat(v) for e, v in
+                                  sorted(vals.get("by_eps", {}).items(), key=lambda x: float(x[0]))}
+                entry[split] = cell
+            out[env][abl] = entry
+    return out
+
+
+def _stat(values: list[float]) -> list[float]:
+    mean, ci = mean_ci95(values)
+    return [mean, ci, sum(1 for v in values if v == v)]
+
+
+def _ordered(rows: dict[str, Any]) -> list[str]:
+    return [a for a in ROW_ORDER if a in rows] + sorted(a for a in rows if a not in ROW_ORDER)
+
+
+def _cell(stat: list[float] | None, scale: float = 1.0, digits: int = 2) -> str:
+    if not stat or stat[2] == 0:
+        return "–"
+    return f"{stat[0] * scale:.{digits}f} ± {stat[1] * scale:.{digits}f}"
+
+
+def markdown(agg: dict[str, dict[str, Any]]) -> str:
+    """The tables of :func:`aggregate` as markdown (see the module docstring)."""
+    lines = ["# Offline evaluation (Table 2 layout)", "",
+             "Means ± 95 % confidence intervals (Student t) over seeds; every ensemble member is "
+             "one seed. RMSE: block-position error of predicted trajectories (t > 0) in cm; "
+             "Hits@1 of action-sequence ranking in %.", ""]
+    for env in sorted(agg):
+        rows = agg[env]
+        lines += [f"## {env.capitalize()}", "",
+                  "| Method | Training RMSE (cm) | Training Hits@1 (%) | Zero-Shot RMSE (cm) "
+                  "| Zero-Shot Hits@1 (%) |", "| --- | ---: | ---: | ---: | ---: |"]
+        for abl in _ordered(rows):
+            r = rows[abl]
+            label = f"**{r['label']}**" if abl == "fwm" else r["label"]
+            cells = []
+            for split, _ in SPLITS:
+                s = r.get(split, {})
+                cells += [_cell(s.get("rmse_traj_cm")), _cell(s.get("hits_at_1"), 100, 1)]
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        lines += ["", f"### {env.capitalize()}: details", "",
+                  "| Method | Split | Seeds | RMSE t=0 (cm) | RMSE t>0 (cm) | Hits@1 (%) | MRR (%) "
+                  "| Ensemble Hits@1 (%) |",
+                  "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+        for abl in _ordered(rows):
+            r = rows[abl]
+            for split, name in SPLITS:
+                s = r.get(split)
+                if not s:
+                    continue
+                lines.append(
+                    f"| {r['label']} | {name} | {r['seeds']} | {_cell(s.get('rmse_t0_cm'))} | "
+                    f"{_cell(s.get('rmse_traj_cm'))} | {_cell(s.get('hits_at_1'), 100, 1)} | "
+                    f"{_cell(s.get('mrr'), 100, 1)} | "
+                    f"{_cell(s.get('ensemble_hits_at_1'), 100, 1)} |")
+        eps = sorted({e for r in rows.values() for split, _ in SPLITS
+                      for e in r.get(split, {}).get("by_eps", {})}, key=float)
+        if eps:
+            lines += ["", f"### {env.capitalize()}: Hits@1 (%) by eps (cm)", "",
+                      "| Method | Split | " + " | ".join(f"{float(e) * 100:g}" for e in eps) + " |",
+                      "| --- | --- | " + " | ".join("---:" for _ in eps) + " |"]
+            for abl in _ordered(rows):
+                r = rows[abl]
+                for split, name in SPLITS:
+                    by = r.get(split, {}).get("by_eps")
+                    if by:
+                        lines.append(f"| {r['label']} | {name} | "
+                                     + " | ".join(_cell(by.get(e), 100, 1) for e in eps) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------ the figure
+
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
+PANEL_W, PANEL_H = 560, 400
+MARGIN_L, MARGIN_R, MARGIN_T, MARGIN_B = 70, 20, 56, 60
+
+
+def _panel(title: str, series: list[tuple[str, tuple[int, int, int], list[tuple[float, float,
+           float]]]], x_max: float) -> np.ndarray:
+    """One Hits@1-vs-eps panel: ``series`` of (label, colour, [(eps_cm, mean, ci)])."""
+    img = np.full((PANEL_H, PANEL_W, 3), 255, np.uint8)
+    x0, x1 = MARGIN_L, PANEL_W - MARGIN_R
+    y0, y1 = PANEL_H - MARGIN_B, MARGIN_T
+
+    def px(eps: float, hits: float) -> tuple[int, int]:
+        fx = eps / x_max if x_max > 0 else 0.0
+        return (int(round(x0 + fx * (x1 - x0))),
+                int(round(y0 - min(max(hits, 0.0), 1.0) * (y0 - y1))))
+
+    for i in range(6):  # y grid and ticks: 0 … 100 %
+        y = px(0, i / 5)[1]
+        cv2.line(img, (x0, y), (x1, y), (225, 225, 225), 1, cv2.LINE_AA)
+        cv2.putText(img, f"{i * 20}", (x0 - 38, y + 5), _FONT, 0.45, (60, 60, 60), 1,
+                    cv2.LINE_AA)
+    for i in range(6):
+        x = px(x_max * i / 5, 0)[0]
+        cv2.line(img, (x, y0), (x, y0 + 5), (60, 60, 60), 1, cv2.LINE_AA)
+        cv2.putText(img, f"{x_max * i / 5:.2g}", (x - 12, y0 + 22), _FONT, 0.45, (60, 60, 60), 1,
+                    cv2.LINE_AA)
+    cv2.rectangle(img, (x0, y1), (x1, y0), (60, 60, 60), 1)
+    cv2.putText(img, title, (x0 + 150, 24), _FONT, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "eps (cm)", ((x0 + x1) // 2 - 30, PANEL_H - 18), _FONT, 0.5, (0, 0, 0), 1,
+                cv2.LINE_AA)
+    cv2.putText(img, "Hits@1 (%)", (8, y1 - 14), _FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    for _label, color, pts in series:
+        if len(pts) > 1:
+            upper = [px(e, m + c) for e, m, c in pts]
+            lower = [px(e, m - c) for e, m, c in reversed(pts)]
+            band = img.copy()
+            cv2.fillPoly(band, [np.array(upper + lower, np.int32)], color)
+            img = cv2.addWeighted(band, 0.18, img, 0.82, 0)
+    for _label, color, pts in series:
+        line = [px(e, m) for e, m, _ in pts]
+        if len(line) > 1:
+            cv2.polylines(img, [np.array(line, np.int32)], False, color, 2, cv2.LINE_AA)
+        for p in line:
+            cv2.circle(img, p, 3, color, -1, cv2.LINE_AA)
+    for i, (label, color, _) in enumerate(series):  # legend, bottom left inside the axes
+        y = y0 - 12 - 18 * (len(series) - 1 - i)
+        cv2.line(img, (x0 + 10, y - 4), (x0 + 34, y - 4), color, 2, cv2.LINE_AA)
+        cv2.putText(img, label.replace("- ", ""), (x0 + 40, y), _FONT, 0.45, (0, 0, 0), 1,
+                    cv2.LINE_AA)
+    return img
+
+
+def figure(agg: dict[str, dict[str, Any]]) -> np.ndarray:
+    """Hits@1 vs eps: one row of (training, zero-shot) panels per environment (BGR image)."""
+    rows = []
+    for env in sorted(agg):
+        by_abl = agg[env]
+        eps_all = [float(e) * 100 for r in by_abl.values() for s, _ in SPLITS
+                   for e in r.get(s, {}).get("by_eps", {})]
+        x_max = max(eps_all) if eps_all else 1.0
+        panels = []
+        for split, name in SPLITS:
+            series = []
+            for abl in _ordered(by_abl):
+                by = by_abl[abl].get(split, {}).get("by_eps", {})
+                pts = [(float(e) * 100, v[0], v[1]) for e, v in by.items() if v[2]]
+                if pts:
+                    color = COLORS[ROW_ORDER.index(abl) % len(COLORS)] if abl in ROW_ORDER \
+                        else (0, 0, 0)
+                    series.append((by_abl[abl]["label"], color, pts))
+            panels.append(_panel(f"{env.capitalize()} - {name}", series, x_max))
+        rows.append(np.concatenate(panels, axis=1))
+    if not rows:
+        rows = [np.full((PANEL_H, 2 * PANEL_W, 3), 255, np.uint8)]
+    return np.concatenate(rows, axis=0)
+
+
+def report(runs: list[str | Path], out: str | Path) -> dict[str, dict[str, Any]]:
+    """Write ``table.md``, ``table.json`` and ``hits_at_1_vs_eps.png`` into ``out``."""
+    agg = aggregate(load_metrics(runs))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.md").write_text(markdown(agg))
+    (out / "table.json").write_text(json.dumps(agg, indent=2))
+    if not cv2.imwrite(str(out / "hits_at_1_vs_eps.png"), figure(agg)):
+        raise OSError(f"could not write {out / 'hits_at_1_vs_eps.png'}")
+    return agg
+

@@ -1,0 +1,667 @@
+"""Train an ensemble of FWMs (``fwm train``): Ray workers, each a vectorised group of members.
+
+A run trains ``ensemble`` members, split into contiguous *groups* (one per worker at the start
+of the run). Each group is one :class:`training.ensemble.VectorizedEnsemble` trained by one
+Ray job (:func:`cluster.runtime.run_tasks`); on a GPU cluster the workers share GPUs in
+fractions when there are more workers than GPUs. The plain loop of one group
+(:func:`train_group`):
+
+1. **Contrastive training** for ``epochs`` epochs (paper: Adam, lr 5e-5, batch 256, 200
+   epochs): member m has seed ``seed · 10000 + m``, which initialises its weights
+   (:func:`training.model.build_model`), shuffles its batches
+   (:func:`training.ensemble.member_batch_indices` with the epoch) and draws its negatives
+   (a batch permutation from its own ``torch.Generator`` per epoch). The group's loss is the
+   sum of the members' losses, so one Adam equals M separate Adams and the group computes
+   exactly what M separately trained members would (tested). After every epoch: held-out
+   evaluation, TensorBoard summaries, an atomic checkpoint.
+2. **Heads on the frozen model** for ``heads_epochs`` epochs (paper: the position decoder, an
+   MLP with two hidden layers, 5 epochs): the in-hand classifier j_ψ (BCE) and the position
+   decoder (MSE) are trained on latents of the frozen model in eval mode (BatchNorm running
+   statistics), with their own Adam (``heads_lr``). Both read the latents of the current and
+   the next frame of every transition.
+
+Held-out data: ``val_fraction`` of the episodes (chosen with the run seed, the same for every
+member) are kept out of training; every epoch each member logs its held-out loss and its
+one-step ranking Hits@1 / MRR (the true next state among the ``eval_batch`` next states of
+the chunk, ranked by the distance to the prediction), and after the heads phase its held-out
+position RMSE (cm) and in-hand accuracy.
+
+Outputs in ``RUN/``: ``config.json`` (resolved run config, model config, member seeds and
+groups, dataset identity), ``checkpoints/group_GGG.pt`` (:mod:`training.checkpoint`),
+``tensorboard/member_MMM/`` (per member: ``losses/*``, ``eval/*``, ``charts/learning_rate``,
+``charts/samples_per_s`` — transitions per second of that member — and ``data/object_crops``
+images), ``progress/group_GGG.json`` and ``summary.json``.
+
+``resume`` continues from the last completed epoch of every group; data order, negatives and
+optimiser state are restored, so an interrupted and resumed CPU run equals an uninterrupted
+one (tested). A worker that dies is re-run on a fresh Ray worker and resumes from its
+checkpoint. For testing that path, ``FWM_FAULT_EXIT=G:E`` makes group G's worker exit hard
+(``os._exit``) right after writing its epoch-E checkpoint, once per run directory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import shutil
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+from cluster.runtime import (
+    RayConfig,
+    WorkerSpec,
+    init_ray,
+    plan_workers,
+    run_tasks,
+    shutdown_ray,
+)
+from sim.dataset import Dataset, DatasetError, Frames, TransitionBatch, open_dataset
+from training.checkpoint import (
+    canonical,
+    group_checkpoint_path,
+    load_checkpoint,
+    save_checkpoint,
+)
+from training.ensemble import VectorizedEnsemble, member_batch_indices
+from training.loss import in_hand_loss, position_loss
+from training.metrics import squared_position_error
+from training.model import ModelConfig
+from training.model import default_config as default_model_config
+from training.optim import LEARNING_RATE, make_optimizer
+
+ABLATIONS: dict[str, dict[str, Any]] = {
+    "fwm": {},
+    "fwm_ae": {"loss": "ae"},
+    "no_edge_actions": {"edge_actions": False},
+    "one_gnn_layer": {"num_layers": 1},
+    "no_rgb": {"use_rgb": False},
+    "no_coordinates": {"use_coords": False},
+    "no_factorization": {"factored": False},
+}
+"""``--ablation`` name → :class:`training.model.ModelConfig` overrides (Table 2 of the paper)."""
+
+ABLATION_LABELS: dict[str, str] = {
+    "fwm": "FWM (ours)",
+    "fwm_ae": "FWM-AE",
+    "no_edge_actions": "- No Edge Actions",
+    "one_gnn_layer": "- 1 GNN Layer",
+    "no_rgb": "- No RGB",
+    "no_coordinates": "- No Coordinates",
+    "no_factorization": "- No Factorization",
+}
+"""How the paper's Table 2 names each configuration."""
+
+MEMBER_SEED_STRIDE = 10_000
+"""Member m of a run with seed s is seeded ``s · MEMBER_SEED_STRIDE + m``."""
+
+FAULT_ENV = "FWM_FAULT_EXIT"
+"""``G:E``: group G's worker calls ``os._exit`` after its epoch-E checkpoint (once per run)."""
+
+RESUMABLE_KEYS = ("epochs", "heads_epochs", "workers", "device", "address", "out", "resume",
+                  "overwrite", "inline", "log_every", "max_retries", "progress")
+"""TrainConfig fields that may change when a run is resumed (all others must match)."""
+
+
+@dataclass
+class TrainConfig:
+    """One ``fwm train`` run."""
+
+    data: str = ""
+    """Training dataset directory (kind "transitions", :mod:`sim.dataset`)."""
+    out: str = "runs/train"
+    ensemble: int = 1
+    """Members trained."""
+    workers: int = 1
+    """Worker groups (Ray jobs, one vectorised ensemble each) of a new run."""
+    epochs: int = 200
+    batch_size: int = 256
+    lr: float = LEARNING_RATE
+    seed: int = 0
+    device: str = "cpu"
+    """``cpu`` or ``cuda`` (Ray gives each worker its GPU or GPU fraction)."""
+    address: str | None = None
+    """Ray cluster to join; None: ``RAY_ADDRESS`` or an embedded local Ray."""
+    ablation: str = "fwm"
+    model: dict[str, Any] = field(default_factory=dict)
+    """Extra :class:`training.model.ModelConfig` overrides, e.g. ``{"latent_dim": 16}``."""
+    heads_epochs: int = 5
+    heads_lr: float = 1e-3
+    val_fraction: float = 0.05
+    """Fraction of episodes held out for evaluation during training (at least one episode if
+    > 0 and the dataset has two or more)."""
+    eval_batch: int = 256
+    """Chunk size of the held-out evaluation (also the candidate set of its one-step ranking)."""
+    eval_max: int = 1024
+    """Held-out transitions evaluated after each epoch (the first ones of the split)."""
+    log_every: int = 50
+    """Optimiser steps between TensorBoard scalar summaries."""
+    dtype: str = "float32"
+    """``float32``, or ``float64`` (exact comparisons)."""
+    max_retries: int = 3
+    """Re-runs of a group whose worker died."""
+    inline: bool = False
+    """Run the groups one after another in this process, without Ray."""
+    resume: bool = False
+    overwrite: bool = False
+    progress: bool = True
+
+
+def default_config(**overrides: Any) -> TrainConfig:
+    """The paper's training setup (Adam 5e-5, batch 256, 200 epochs, 5 decoder epochs)."""
+    return TrainConfig(**overrides)
+
+
+def member_seed(seed: int, member: int) -> int:
+    """The seed of member ``member`` of a run with seed ``seed``."""
+    if not 0 <= member < MEMBER_SEED_STRIDE:
+        raise ValueError(f"member index must be in [0, {MEMBER_SEED_STRIDE})")
+    return seed * MEMBER_SEED_STRIDE + member
+
+
+def split_groups(members: int, workers: int) -> list[list[int]]:
+    """Contiguous, near-equal groups of member indices, one per worker (none empty)."""
+    return [a.tolist() for a in np.array_split(np.arange(members), min(workers, members))]
+
+
+def resolve_model_config(cfg: TrainConfig, num_objects: int) -> ModelConfig:
+    """The model of ``cfg``: the ablation's switches plus the ``cfg.model`` overrides."""
+    if cfg.ablation not in ABLATIONS:
+        raise ValueError(f"unknown ablation {cfg.ablation!r}; choose one of "
+                         f"{', '.join(ABLATIONS)}")
+    over = {**ABLATIONS[cfg.ablation], **cfg.model}
+    if not over.get("factored", True):
+        over.setdefault("num_objects", num_objects)
+    return default_model_config(**over)
+
+
+def stream_generator(seed: int, epoch: int, stream: str) -> torch.Generator:
+    """A CPU generator for one purpose (``stream``) of one member seed in one epoch."""
+    digest = hashlib.sha256(f"{seed}:{epoch}:{stream}".encode()).digest()
+    return torch.Generator().manual_seed(int.from_bytes(digest[:8], "little") >> 1)
+
+
+def split_transitions(episode_of_transition: torch.Tensor, val_fraction: float, seed: int,
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Training and held-out transitions (indices into ``Frames.transition_index``), by episode.
+
+    ``episode_of_transition`` is the episode id of every transition. ``round(val_fraction ·
+    episodes)`` episodes (at least one if ``val_fraction > 0``, never all) are held out, chosen
+    with ``seed``.
+    """
+    ep_of_t = episode_of_transition.cpu()
+    episodes = torch.unique(ep_of_t)
+    n = len(episodes)
+    n_val = 0 if val_fraction <= 0 or n < 2 else min(n - 1, max(1, round(val_fraction * n)))
+    perm = torch.randperm(n, generator=stream_generator(seed, 0, "validation"))
+    held_out = torch.isin(ep_of_t, episodes[perm[:n_val]])
+    all_t = torch.arange(len(ep_of_t))
+    return all_t[~held_out], all_t[held_out]
+
+
+def dataset_episode_of_transition(ds: Dataset) -> torch.Tensor:
+    """The episode id of every transition of ``ds``, read from the shards' small arrays only."""
+    parts = [ds.read_shard(int(s["index"]), ("episode", "done")) for s in ds.shards]
+    episode = np.concatenate([p["episode"] for p in parts])
+    done = np.concatenate([p["done"] for p in parts])
+    return torch.from_numpy(episode[~done])
+
+
+def member_batch(frames: Frames, idx: torch.Tensor, dtype: torch.dtype) -> TransitionBatch:
+    """Transitions ``idx (M, B)`` as one :class:`TransitionBatch` with fields ``(M, B, ...)``."""
+    m, b = idx.shape
+    tb = frames.transition_batch(idx.reshape(-1))
+    out = {}
+    for f in dataclasses.fields(tb):
+        t = getattr(tb, f.name)
+        t = t.reshape(m, b, *t.shape[1:])
+        out[f.name] = t.to(dtype) if t.is_floating_point() else t
+    return TransitionBatch(**out)
+
+
+def run_identity(cfg: TrainConfig, model_cfg: ModelConfig, manifest: dict) -> dict[str, Any]:
+    """What a checkpoint must share with the run that resumes it."""
+    return canonical({
+        "model_config": asdict(model_cfg), "batch_size": cfg.batch_size, "lr": cfg.lr,
+        "heads_lr": cfg.heads_lr, "seed": cfg.seed, "dtype": cfg.dtype,
+        "val_fraction": cfg.val_fraction,
+        "data_shards": [s["sha256"] for s in manifest["shards"]],
+    })
+
+
+def crops_image(obs: torch.Tensor, scale: int = 4) -> torch.Tensor:
+    """``(K, 14, S, S)`` object images → ``(3, 2·S·scale, K·S·scale)``: RGB of view 0 on top,
+    view 1 below, objects left to right (a TensorBoard image summary)."""
+    views = torch.stack([obs[:, 0:3], obs[:, 7:10]])  # (2, K, 3, S, S)
+    img = views.permute(2, 0, 3, 1, 4).flatten(3, 4).flatten(1, 2)  # (3, 2S, K·S)
+    img = img.repeat_interleave(scale, 1).repeat_interleave(scale, 2)
+    return img.float().clamp(0, 1).cpu()
+
+
+@torch.no_grad()
+def evaluate_transitions(ens: VectorizedEnsemble, frames: Frames, idx: torch.Tensor,
+                         cfg: TrainConfig, heads: bool) -> list[dict[str, float]]:
+    """Per-member numbers on transitions ``idx`` (eval mode): loss terms, one-step ranking.
+
+    The loss uses the fixed negatives "next transition of the chunk". The one-step ranking
+    ranks the true next latent among the chunk's next latents by squared Euclidean distance to
+    the prediction (ties count against it). With ``heads`` also the position RMSE [cm] and the
+    in-hand accuracy over both frames of every transition.
+    """
+    dtype = next(ens.parameters()).dtype
+    was_training = ens.training
+    ens.eval()
+    m = ens.num_members
+    sums: dict[str, torch.Tensor] = {}
+    n_total = 0
+    for s in range(0, len(idx), cfg.eval_batch):
+        chunk = idx[s : s + cfg.eval_batch]
+        n = len(chunk)
+        tb = member_batch(frames, chunk.unsqueeze(0).expand(m, -1), dtype)
+        perm = torch.roll(torch.arange(n, device=tb.obs.device), 1).expand(m, -1)
+        loss, terms = ens.loss(tb.obs, tb.action, tb.next_obs, perm=perm)
+        z_both = ens.encode(torch.cat([tb.obs, tb.next_obs], dim=1))
+        z, z_next = z_both.split([n, n], dim=1)
+        z_pred = ens.transition(z, tb.action)
+        d = torch.cdist(z_pred.flatten(-2), z_next.flatten(-2),
+                        compute_mode="donot_use_mm_for_euclid_dist").pow(2)  # (M, n, n)
+        own = d.diagonal(dim1=-2, dim2=-1)
+        ranks = (d <= own[..., None]).sum(-1).double()  # 1 + others at most as far
+        vals = {"loss": loss * n, **{k: v * n for k, v in terms.items()},
+                "hits_at_1": (ranks == 1).double().sum(-1), "mrr": (1.0 / ranks).sum(-1)}
+        if heads:
+            pos = ens.decode_position(z_both)
+            target = torch.cat([tb.positions, tb.next_positions], dim=1)
+            held = torch.cat([tb.in_hand, tb.next_in_hand], dim=1)
+            sq = squared_position_error(pos, target)  # (M, 2n, K) m²
+            acc = ((ens.in_hand_logits(z_both) > 0) == held).double()
+            vals["position_sq_m2"] = sq.double().mean((-2, -1)) * n
+            vals["in_hand_accuracy"] = acc.mean((-2, -1)) * n
+        for k, v in vals.items():
+            sums[k] = sums.get(k, 0.0) + v.double().cpu()
+        n_total += n
+    ens.train(was_training)
+    out = []
+    for i in range(m):
+        row = {k: float(v[i]) / n_total for k, v in sums.items()}
+        if heads:
+            row["position_rmse_cm"] = 100.0 * math.sqrt(row.pop("position_sq_m2"))
+        out.append(row)
+    return out
+
+
+def train_step(ens: VectorizedEnsemble, opt: torch.optim.Optimizer, batch: TransitionBatch,
+               perm: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """One optimiser step of every member: ``batch`` fields ``(M, B, ...)``, negatives' batch
+    permutations ``perm (M, B)``. Returns the detached per-member losses and loss terms."""
+    loss, terms = ens.loss(batch.obs, batch.action, batch.next_obs, perm=perm)
+    opt.zero_grad(set_to_none=True)
+    loss.sum().backward()
+    opt.step()
+    return loss.detach(), terms
+
+
+class ProgressFile:
+    """``RUN/progress/group_GGG.json``: how far a group is, in epochs (training + heads)."""
+
+    def __init__(self, run: Path, group: int, members: list[int], total_epochs: int):
+        self.path = run / "progress" / f"group_{group:03d}.json"
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.info = {"group": group, "members": members, "total_epochs": total_epochs}
+        self.last = 0.0
+
+    def update(self, epochs_done: float, force: bool = False) -> None:
+        """Record ``epochs_done`` (written at most once per second unless ``force``)."""
+        now = time.monotonic()
+        if not force and now - self.last < 1.0:
+            return
+        self.last = now
+        tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
+        tmp.write_text(json.dumps({**self.info, "epochs_done": epochs_done}))
+        os.replace(tmp, self.path)
+
+
+def _maybe_inject_fault(run: Path, group: int, epoch: int) -> None:
+    """The :data:`FAULT_ENV` test hook: exit hard once, right after a checkpoint."""
+    spec = os.environ.get(FAULT_ENV)
+    if not spec:
+        return
+    g, e = (int(x) for x in spec.split(":"))
+    marker = run / "checkpoints" / f".fault-injected-group_{group:03d}"
+    if (g, e) == (group, epoch) and not marker.exists():
+        marker.touch()
+        os._exit(86)
+
+
+def train_group(cfg: TrainConfig, group: int, members: list[int],
+                device: str | None = None) -> dict[str, Any]:
+    """Train (or resume) one group of members as one vectorised ensemble; see the module doc.
+
+    ``device`` overrides ``cfg.device`` (a Ray worker passes its own). Returns the group's
+    summary: members, seeds, epochs, steps, wall time, member-samples per second and the last
+    held-out numbers of every member.
+    """
+    dev = torch.device(device or cfg.device)
+    dtype = getattr(torch, cfg.dtype)
+    run = Path(cfg.out)
+    ds = open_dataset(cfg.data, verify=False)
+    frames = ds.load_frames(dev)
+    train_t, val_t = split_transitions(frames.episode[frames.transition_index],
+                                       cfg.val_fraction, cfg.seed)
+    eval_t = (val_t if len(val_t) else train_t)[: cfg.eval_max]
+    bsz = cfg.batch_size
+    n_batches = len(train_t) // bsz
+    if n_batches == 0:
+        raise ValueError(f"{len(train_t)} training transitions are fewer than one batch of "
+                         f"{bsz}; lower --batch-size or collect more data")
+    model_cfg = resolve_model_config(cfg, ds.nobj)
+    seeds = [member_seed(cfg.seed, m) for m in members]
+    ens = VectorizedEnsemble(model_cfg, seeds).to(device=dev, dtype=dtype).train()
+    heads = [*ens.net.in_hand.parameters(), *ens.net.position_decoder.parameters()]
+    head_ids = {id(p) for p in heads}
+    opt = make_optimizer([p for p in ens.parameters() if id(p) not in head_ids], lr=cfg.lr)
+    heads_opt = make_optimizer(heads, lr=cfg.heads_lr)
+    identity = {**run_identity(cfg, model_cfg, ds.manifest), "members": members, "seeds": seeds}
+    ckpt = group_checkpoint_path(run, group)
+    epoch = heads_epoch = step = 0
+    history: list[dict[str, Any]] = []
+    if ckpt.exists():
+        state = load_checkpoint(ckpt, identity, map_location=dev)
+        ens.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        heads_opt.load_state_dict(state["heads_optimizer"])
+        epoch, heads_epoch, step = state["epoch"], state["heads_epoch"], state["step"]
+        history = list(state["history"])
+    if epoch < cfg.epochs and heads_epoch > 0:
+        # resumed with more epochs after the heads phase: train the heads anew afterwards,
+        # from their initial weights, as a run of this many epochs does
+        fresh = VectorizedEnsemble(model_cfg, seeds).to(device=dev, dtype=dtype)
+        ens.net.in_hand.load_state_dict(fresh.net.in_hand.state_dict())
+        ens.net.position_decoder.load_state_dict(fresh.net.position_decoder.state_dict())
+        heads_opt = make_optimizer(heads, lr=cfg.heads_lr)
+        heads_epoch = 0
+    writers = [SummaryWriter(str(run / "tensorboard" / f"member_{m:03d}"),
+                             purge_step=step + 1 if step else None) for m in members]
+    progress = ProgressFile(run, group, members, cfg.epochs + cfg.heads_epochs)
+
+    def save() -> None:
+        for w in writers:
+            w.flush()
+        save_checkpoint(ckpt, {
+            "identity": json.dumps(identity, sort_keys=True), "members": members,
+            "seeds": seeds, "epoch": epoch, "heads_epoch": heads_epoch, "step": step,
+            "model": ens.state_dict(), "optimizer": opt.state_dict(),
+            "heads_optimizer": heads_opt.state_dict(), "history": history})
+
+    def log(prefix: str, rows: list[dict[str, float]]) -> None:
+        for w, row in zip(writers, rows, strict=True):
+            for k, v in row.items():
+                w.add_scalar(f"{prefix}/{k}", v, step)
+
+    start = time.perf_counter()
+    samples = 0
+    try:
+        # ---- 1. contrastive (or FWM-AE) training of the whole model
+        while epoch < cfg.epochs:
+            ens.train()
+            idx = member_batch_indices(len(train_t), bsz, seeds, epoch=epoch)  # (M, nb, B)
+            negatives = [stream_generator(s, epoch, "negatives") for s in seeds]
+            sums: dict[str, torch.Tensor] = {}
+            n_sum, t_log = 0, time.perf_counter()
+            for b in range(n_batches):
+                batch = member_batch(frames, train_t[idx[:, b]], dtype)
+                perm = torch.stack([torch.randperm(bsz, generator=g) for g in negatives])
+                loss, terms = train_step(ens, opt, batch, perm.to(dev))
+                step += 1
+                samples += bsz * len(members)
+                for k, v in {"total": loss, **terms}.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                n_sum += 1
+                if b == 0:
+                    for w, obs in zip(writers, batch.obs[:, 0], strict=True):
+                        w.add_image("data/object_crops", crops_image(obs), step)
+                if n_sum == cfg.log_every or b == n_batches - 1:
+                    rate = n_sum * bsz / (time.perf_counter() - t_log)
+                    rows = [{k: float(v[i]) / n_sum for k, v in sums.items()}
+                            for i in range(len(members))]
+                    log("losses", rows)
+                    log("charts", [{"learning_rate": opt.param_groups[0]["lr"],
+                                    "samples_per_s": rate}] * len(members))
+                    sums, n_sum, t_log = {}, 0, time.perf_counter()
+                progress.update(epoch + (b + 1) / n_batches)
+            rows = evaluate_transitions(ens, frames, eval_t, cfg, heads=False)
+            log("eval", rows)
+            epoch += 1
+            history.append({"epoch": epoch, "step": step, "eval": rows})
+            save()
+            progress.update(epoch, force=True)
+            _maybe_inject_fault(run, group, epoch)
+        # ---- 2. in-hand classifier and position decoder on the frozen model
+        while heads_epoch < cfg.heads_epochs:
+            ens.eval()
+            order = torch.stack([torch.randperm(len(train_t),
+                                                generator=stream_generator(s, heads_epoch,
+                                                                           "heads"))
+                                 for s in seeds])
+            for b in range(n_batches):
+                batch = member_batch(frames, train_t[order[:, b * bsz : (b + 1) * bsz]], dtype)
+                with torch.no_grad():
+                    z = ens.encode(torch.cat([batch.obs, batch.next_obs], dim=1))
+                held = torch.cat([batch.in_hand, batch.next_in_hand], dim=1)
+                target = torch.cat([batch.positions, batch.next_positions], dim=1)
+                bce = in_hand_loss(ens.in_hand_logits(z), held)
+                mse_cm2 = position_loss(ens.decode_position(z), target) * 1e4
+                heads_opt.zero_grad(set_to_none=True)
+                (bce + mse_cm2).sum().backward()
+                heads_opt.step()
+                step += 1
+                if b % cfg.log_every == 0 or b == n_batches - 1:
+                    log("losses", [{"in_hand_bce": float(bce[i].detach()),
+                                    "position_mse_cm2": float(mse_cm2[i].detach())}
+                                   for i in range(len(members))])
+                progress.update(cfg.epochs + heads_epoch + (b + 1) / n_batches)
+            heads_epoch += 1
+            rows = evaluate_transitions(ens, frames, eval_t, cfg, heads=True)
+            log("eval", [{k: r[k] for k in ("position_rmse_cm", "in_hand_accuracy")}
+                         for r in rows])
+            history.append({"heads_epoch": heads_epoch, "step": step, "eval": rows})
+            save()
+            progress.update(cfg.epochs + heads_epoch, force=True)
+    finally:
+        for w in writers:
+            w.close()
+    wall = time.perf_counter() - start
+    return {"group": group, "members": members, "seeds": seeds, "epoch": epoch,
+            "heads_epoch": heads_epoch, "step": step, "wall_s": wall,
+            "member_samples_per_s": samples / wall if samples else None,
+            "held_out": "validation" if len(val_t) else "training",
+            "last_eval": history[-1]["eval"] if history else None}
+
+
+# ------------------------------------------------------------------------------ the driver
+
+
+def _group_job(payload: dict[str, Any], spec: WorkerSpec) -> dict[str, Any]:
+    """One Ray job: train the payload's group on the worker's device."""
+    cfg = TrainConfig(**payload["config"])
+    return train_group(cfg, payload["group"], payload["members"], device=spec.device)
+
+
+def plan_group_workers(cfg: TrainConfig, jobs: int, resources: dict[str, float],
+                       ) -> list[WorkerSpec]:
+    """Worker specs for ``min(cfg.workers, jobs)`` workers on the cluster's ``resources``.
+
+    CUDA: one GPU each, or an equal fraction of the GPUs when there are more workers than
+    GPUs (several groups share a card). CPU: the cluster's cores split evenly.
+    """
+    k = min(cfg.workers, jobs)
+    if cfg.device == "cuda":
+        gpus = float(resources.get("GPU", 0.0))
+        per = None if k <= gpus or gpus <= 0 else math.floor(gpus / k * 1e4) / 1e4
+        return plan_workers(k, gpu_per_worker=per, device="cuda", resources=resources)
+    specs = plan_workers(k, device="cpu", resources=resources)
+    cpus = max(1.0, float(int(resources.get("CPU", 1.0) // k)))
+    return [dataclasses.replace(s, num_cpus=cpus) for s in specs]
+
+
+def resume_config(run: str | Path, **given: Any) -> TrainConfig:
+    """The config to resume ``run`` with: its stored config, updated by the non-None ``given``
+    values, which may differ only in :data:`RESUMABLE_KEYS`. Raises ValueError otherwise."""
+    path = Path(run) / "config.json"
+    if not path.is_file():
+        raise ValueError(f"nothing to resume: {str(path)!r} does not exist")
+    stored = json.loads(path.read_text())["train"]
+    merged = dict(stored)
+    for k, v in given.items():
+        if v is None:
+            continue
+        if k == "model":
+            v = {**stored.get("model", {}), **v}
+        if k not in RESUMABLE_KEYS and canonical(v) != canonical(stored.get(k)):
+            raise ValueError(f"cannot resume {str(run)!r} with {k}={v!r}: the run has "
+                             f"{k}={stored.get(k)!r}")
+        merged[k] = v
+    merged.update(resume=True, out=str(run))
+    return TrainConfig(**merged)
+
+
+def _clear_outputs(run: Path) -> None:
+    """Remove what an earlier run wrote into ``run`` (for ``overwrite``)."""
+    for name in ("checkpoints", "tensorboard", "progress"):
+        if (run / name).exists():
+            shutil.rmtree(run / name)
+    for name in ("config.json", "summary.json", "metrics.json"):
+        (run / name).unlink(missing_ok=True)
+
+
+def _progress_bar(run: Path, total: float, enabled: bool) -> Callable[[], None]:
+    """A tqdm bar over member-epochs fed from the groups' progress files; returns its stop."""
+    stop = threading.Event()
+
+    def poll() -> None:
+        bar = tqdm(total=total, unit="member-epoch", desc="train", dynamic_ncols=True,
+                   bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} [{elapsed}<{remaining}]")
+        def update() -> None:
+            done = 0.0
+            for p in (run / "progress").glob("group_*.json"):
+                try:
+                    info = json.loads(p.read_text())
+                except (OSError, json.JSONDecodeError):
+                    continue
+                done += info["epochs_done"] * len(info["members"])
+            bar.n = min(done, total)
+            bar.refresh()
+
+        update()
+        while not stop.wait(1.0):
+            update()
+        update()
+        bar.close()
+
+    if not enabled:
+        return lambda: None
+    thread = threading.Thread(target=poll, daemon=True)
+    thread.start()
+
+    def finish() -> None:
+        stop.set()
+        thread.join()
+
+    return finish
+
+
+def train(cfg: TrainConfig) -> dict[str, Any]:
+    """Run (or resume) ``cfg``: write ``config.json``, train every group, write ``summary.json``.
+
+    Returns the summary (``interrupted`` is True after Ctrl-C; the checkpoints of the completed
+    epochs stay, ``resume`` continues). Raises ValueError / DatasetError / CheckpointError for
+    unusable input.
+    """
+    run = Path(cfg.out)
+    if cfg.device not in ("cpu", "cuda") and not (cfg.inline and cfg.device.startswith("cuda:")):
+        raise ValueError(f"device must be cpu or cuda (cuda:N only inline), got {cfg.device!r}")
+    for name in ("ensemble", "workers", "epochs", "batch_size", "eval_batch", "log_every"):
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
+    if cfg.heads_epochs < 0:
+        raise ValueError(f"heads_epochs must be >= 0, got {cfg.heads_epochs}")
+    if cfg.dtype not in ("float32", "float64"):
+        raise ValueError(f"dtype must be float32 or float64, got {cfg.dtype!r}")
+    ds = open_dataset(cfg.data, verify=True)
+    if ds.kind != "transitions":
+        raise DatasetError(f"{cfg.data}: training needs a transitions dataset, got {ds.kind}")
+    model_cfg = resolve_model_config(cfg, ds.nobj)
+    n_train = len(split_transitions(dataset_episode_of_transition(ds), cfg.val_fraction,
+                                    cfg.seed)[0])
+    if n_train < cfg.batch_size:
+        raise ValueError(f"{n_train} training transitions are fewer than one batch of "
+                         f"{cfg.batch_size}; lower the batch size or collect more data")
+    if cfg.resume and (run / "config.json").is_file():
+        groups = json.loads((run / "config.json").read_text())["groups"]
+        identity = run_identity(cfg, model_cfg, ds.manifest)
+        for g, members in enumerate(groups):  # fail here, not inside a worker
+            if group_checkpoint_path(run, g).exists():
+                seeds = [member_seed(cfg.seed, m) for m in members]
+                load_checkpoint(group_checkpoint_path(run, g),
+                                {**identity, "members": members, "seeds": seeds})
+    else:
+        if cfg.overwrite:
+            _clear_outputs(run)
+        groups = split_groups(cfg.ensemble, cfg.workers)
+    run.mkdir(parents=True, exist_ok=True)
+    seeds = [member_seed(cfg.seed, m) for m in range(cfg.ensemble)]
+    resolved = {
+        "train": asdict(cfg), "model_config": asdict(model_cfg),
+        "latent_dim": model_cfg.latent_dim, "label": ABLATION_LABELS[cfg.ablation],
+        "member_seeds": seeds, "groups": groups,
+        "dataset": {"path": str(Path(cfg.data).resolve()), "env": ds.env, "split": ds.split,
+                    "tasks": ds.tasks, "nobj": ds.nobj, "counts": ds.manifest["counts"],
+                    "shards": [s["sha256"] for s in ds.manifest["shards"]]},
+    }
+    tmp = run / ".config.json.tmp"
+    tmp.write_text(json.dumps(canonical(resolved), indent=2))
+    os.replace(tmp, run / "config.json")
+    payloads = [{"config": asdict(cfg), "group": g, "members": grp}
+                for g, grp in enumerate(groups)]
+    stop_bar = _progress_bar(run, cfg.ensemble * (cfg.epochs + cfg.heads_epochs), cfg.progress)
+    start = time.perf_counter()
+    interrupted = False
+    results: list[dict[str, Any]] = []
+    embedded = False
+    try:
+        if cfg.inline:
+            spec = WorkerSpec(0, float(torch.get_num_threads()), 0.0, cfg.device)
+            results = run_tasks(_group_job, payloads, [spec], inline=True, show_progress=False)
+        else:
+            info = init_ray(RayConfig(address=cfg.address))
+            embedded = info["embedded"]
+            specs = plan_group_workers(cfg, len(payloads), info["resources"])
+            results = run_tasks(_group_job, payloads, specs, max_retries=cfg.max_retries,
+                                show_progress=False)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        stop_bar()
+        if embedded:
+            shutdown_ray()
+    wall = time.perf_counter() - start
+    summary = {
+        "out": str(run), "label": ABLATION_LABELS[cfg.ablation], "ensemble": cfg.ensemble,
+        "latent_dim": model_cfg.latent_dim, "groups": groups, "wall_s": wall,
+        "interrupted": interrupted,
+        "member_samples_per_s": sum(r["member_samples_per_s"] or 0.0 for r in results) or None,
+        "per_group": results,
+    }
+    (run / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary

@@ -13,7 +13,8 @@ import importlib
 import sys
 from pathlib import Path
 
-COMMAND_MODULES = ("fwm.commands.sim",)
+COMMAND_MODULES = ("fwm.commands.sim", "fwm.commands.data", "fwm.commands.collect",
+                   "fwm.commands.train")
 """Modules whose ``add_commands`` register a command group each."""
 
 

@@ -2,8 +2,9 @@
 # One GPU session of the simulation core; results go to $OUT (the device tool brings them back).
 # Run on the device machine from the repo root after the offline wheels are unpacked into
 # /tmp/site (see benchmarks/RESULTS.md):  bash benchmarks/gpu_session.sh STAGE
-# STAGE: throughput | cubes | shapes-train | shapes-zero_shot | collect | train | quality | all
-# (all: the collect and train benchmarks and a short Cubes quality run, sized for one call)
+# STAGE: throughput | cubes | shapes-train | shapes-zero_shot | collect | train | quality | all | short
+# (all: the collect and train benchmarks and a short Cubes quality run, sized for one call;
+#  short: the training benchmark and the 8192-world collection row only)
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD:${PYTHONPATH:-} PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -46,9 +47,15 @@ case $stage in
     fwm evaluate $R --data $D/opt_train $D/opt_zero_shot $D/rank_train $D/rank_zero_shot \
       --device cuda 2>&1 | tail -20 | tee -a "$OUT/quality.log"
     for d in train opt_train rank_train; do fwm data info $D/$d >> "$OUT/quality.log"; done ;;
+  short)
+    timeout 45 python benchmarks/train_throughput.py --device cuda --members 1 5 20 --batches 10 \
+      --out "$OUT/train_throughput_gpu.json" 2>&1 | tee "$OUT/train_throughput.log"
+    timeout 160 python benchmarks/collect_throughput.py --device cuda --worlds 8192 \
+      --transitions 81920 --out "$OUT/collect_throughput_8192.json" 2>&1 \
+      | tee -a "$OUT/collect_throughput.log" ;;
   all)
     D=/tmp/fwm-data; R=$OUT/run_cubes; mkdir -p $D
-    timeout 190 python benchmarks/collect_throughput.py --device cuda --worlds 8192 \
+    timeout 170 python benchmarks/collect_throughput.py --device cuda --worlds 8192 \
       --transitions 81920 --keep $D/tp --out "$OUT/collect_throughput_8192.json" 2>&1 \
       | tee -a "$OUT/collect_throughput.log"
     timeout 50 python benchmarks/train_throughput.py --device cuda --members 1 5 20 --batches 10 \

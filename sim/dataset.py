@@ -69,7 +69,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -81,6 +80,7 @@ import torch
 from tqdm import tqdm
 
 from sim.blocks import WORKSPACE_X, WORKSPACE_Y
+from sim.fileio import TMP_PREFIX, atomic_open, atomic_write_bytes
 from sim.observation import (
     CHANNELS_PER_VIEW,
     SIDE_VIEWS,
@@ -92,7 +92,6 @@ KINDS = ("transitions", "ranking")
 MANIFEST = "manifest.json"
 CONFIG = "config.json"
 SHARD_DIR = "shards"
-TMP_PREFIX = ".tmp-"
 """Temporary files (shards and manifest being written) start with this; never in a manifest."""
 RGB_CHANNELS = (0, 1, 2, 7, 8, 9)
 """Channels of ``FactoredState.images`` holding RGB (view 0, then view 1)."""
@@ -333,15 +332,6 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f"{TMP_PREFIX}{path.name}.{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def _read_manifest(path: Path) -> dict:
     mpath = path / MANIFEST
     if not path.is_dir():
@@ -426,7 +416,7 @@ class DatasetWriter:
             if self.shard_dir.exists():
                 shutil.rmtree(self.shard_dir)
         self.shard_dir.mkdir(parents=True, exist_ok=True)
-        _atomic_write_bytes(self.path / CONFIG,
+        atomic_write_bytes(self.path / CONFIG,
                             json.dumps(self.meta["config"], indent=2).encode())
         self.manifest = dict(schema_version=SCHEMA_VERSION, **self.meta,
                              counts=dict(frames=0, transitions=0, episodes=0, examples=0),
@@ -479,14 +469,10 @@ class DatasetWriter:
         name = shard_name(index)
         n = _check_arrays(self.meta, arrays, f"shard {name}")
         final = self.shard_dir / name
-        tmp = self.shard_dir / f"{TMP_PREFIX}{name}.{os.getpid()}"
-        with open(tmp, "wb") as f:
+        with atomic_open(final, "wb") as f:
             np.savez_compressed(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        entry = dict(index=int(index), name=name, sha256=_sha256(tmp),
-                     bytes=tmp.stat().st_size, **_counts(self.meta["kind"], arrays, n))
-        os.replace(tmp, final)
+        entry = dict(index=int(index), name=name, sha256=_sha256(final),
+                     bytes=final.stat().st_size, **_counts(self.meta["kind"], arrays, n))
         shards = sorted([*self.manifest["shards"], entry], key=lambda s: s["index"])
         self.manifest["shards"] = shards
         self.manifest["counts"] = {c: sum(s[c] for s in shards)
@@ -495,7 +481,7 @@ class DatasetWriter:
         return entry
 
     def _write_manifest(self) -> None:
-        _atomic_write_bytes(self.path / MANIFEST, json.dumps(self.manifest, indent=2).encode())
+        atomic_write_bytes(self.path / MANIFEST, json.dumps(self.manifest, indent=2).encode())
 
 
 # --------------------------------------------------------------------- loading

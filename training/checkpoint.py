@@ -14,20 +14,21 @@ it loads with ``torch.load(..., weights_only=True)``:
 - ``model`` (the group's :class:`training.ensemble.VectorizedEnsemble` state dict), ``optimizer``
   and ``heads_optimizer`` (Adam state dicts), ``history`` (per-epoch numbers, a list of dicts).
 
-Writes go to a temporary file in the same directory that is flushed, fsync'd and then
-``os.replace`` d over the target, so a crash leaves either the old or the new checkpoint, never a
-torn one. A file that is truncated or corrupt anyway gives :class:`CheckpointError` naming it.
+Writes go through :func:`sim.fileio.atomic_open` (temporary file, fsync, ``os.replace``; a
+Ctrl-C waits until the file is in place), so a crash leaves either the old or the new
+checkpoint, never a torn one. A file that is truncated or corrupt anyway gives
+:class:`CheckpointError` naming it.
 """
 
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from sim.fileio import atomic_open
 from training.ensemble import VectorizedEnsemble
 from training.model import ModelConfig
 
@@ -51,17 +52,8 @@ def canonical(value: Any) -> Any:
 
 def save_checkpoint(path: str | Path, state: dict[str, Any]) -> None:
     """Atomically write ``state`` (plus ``format``/``version``) to ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            torch.save({"format": FORMAT, "version": VERSION, **state}, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_open(path, "wb") as fh:
+        torch.save({"format": FORMAT, "version": VERSION, **state}, fh)
 
 
 def load_checkpoint(path: str | Path, identity: dict[str, Any] | None = None,

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -32,6 +31,7 @@ import torch
 from tqdm import tqdm
 
 from sim.dataset import Dataset, DatasetError, Frames, RankingSet, normalize_action, open_dataset
+from sim.fileio import atomic_write_text
 from training.checkpoint import load_ensemble
 from training.ensemble import VectorizedEnsemble
 from training.metrics import (
@@ -257,8 +257,5 @@ def evaluate_run(cfg: EvaluateConfig) -> dict[str, Any]:
         "wall_s": time.perf_counter() - start, "datasets": results,
         "summary": summarize(results, ens.num_members),
     }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(metrics, indent=2))
-    os.replace(tmp, out)
+    atomic_write_text(out, json.dumps(metrics, indent=2))
     return metrics

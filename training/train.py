@@ -68,6 +68,7 @@ from cluster.runtime import (
     shutdown_ray,
 )
 from sim.dataset import Dataset, DatasetError, Frames, TransitionBatch, open_dataset
+from sim.fileio import atomic_write_text
 from training.checkpoint import (
     canonical,
     group_checkpoint_path,
@@ -327,9 +328,7 @@ class ProgressFile:
         if not force and now - self.last < 1.0:
             return
         self.last = now
-        tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
-        tmp.write_text(json.dumps({**self.info, "epochs_done": epochs_done}))
-        os.replace(tmp, self.path)
+        atomic_write_text(self.path, json.dumps({**self.info, "epochs_done": epochs_done}))
 
 
 def _maybe_inject_fault(run: Path, group: int, epoch: int) -> None:
@@ -629,9 +628,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                     "tasks": ds.tasks, "nobj": ds.nobj, "counts": ds.manifest["counts"],
                     "shards": [s["sha256"] for s in ds.manifest["shards"]]},
     }
-    tmp = run / ".config.json.tmp"
-    tmp.write_text(json.dumps(canonical(resolved), indent=2))
-    os.replace(tmp, run / "config.json")
+    atomic_write_text(run / "config.json", json.dumps(canonical(resolved), indent=2))
     payloads = [{"config": asdict(cfg), "group": g, "members": grp}
                 for g, grp in enumerate(groups)]
     stop_bar = _progress_bar(run, cfg.ensemble * (cfg.epochs + cfg.heads_epochs), cfg.progress)
@@ -663,5 +660,5 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         "member_samples_per_s": sum(r["member_samples_per_s"] or 0.0 for r in results) or None,
         "per_group": results,
     }
-    (run / "summary.json").write_text(json.dumps(summary, indent=2))
+    atomic_write_text(run / "summary.json", json.dumps(summary, indent=2))
     return summary

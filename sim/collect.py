@@ -62,6 +62,7 @@ from sim.dataset import (
 )
 from sim.env import BatchedEnv, EnvConfig
 from sim.experts import POLICIES, make_policy
+from sim.fileio import atomic_write_text
 from sim.observation import FactoredObserver, ObservationConfig
 from sim.scene import SceneConfig
 from sim.tasks import (
@@ -799,7 +800,7 @@ def run_collection(cfg: CollectConfig, progress: bool = True) -> dict:
                  devices=[s.device for s in specs], cluster=cluster),
         interrupted=interrupted,
     )
-    (Path(cfg.out) / "summary.json").write_text(json.dumps(summary, indent=2))
+    atomic_write_text(Path(cfg.out) / "summary.json", json.dumps(summary, indent=2))
     return summary
 
 

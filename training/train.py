@@ -250,12 +250,24 @@ def crops_image(obs: torch.Tensor, scale: int = 4) -> torch.Tensor:
     return img.float().clamp(0, 1).cpu()
 
 
+def eval_negatives(n: int, seed: int = 0) -> torch.Tensor:
+    """A random cyclic derangement of ``range(n)`` (n >= 2): ``perm[o[j]] = o[j + 1]`` for a
+    seeded random order ``o``, so no transition is its own negative."""
+    order = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
+    perm = torch.empty(n, dtype=torch.long)
+    perm[order] = torch.roll(order, -1)
+    return perm
+
+
 @torch.no_grad()
 def evaluate_transitions(ens: VectorizedEnsemble, frames: Frames, idx: torch.Tensor,
                          cfg: TrainConfig, heads: bool) -> list[dict[str, float]]:
     """Per-member numbers on transitions ``idx`` (eval mode): loss terms, one-step ranking.
 
-    The loss uses the fixed negatives "next transition of the chunk". The one-step ranking
+    The loss draws each transition's negative from another transition of the chunk by a fixed
+    random cycle (seeded, so every epoch and member sees the same negatives; never itself, and
+    not simply its neighbour, which in episode order is nearly the same state). The one-step
+    ranking
     ranks the true next latent among the chunk's next latents by squared Euclidean distance to
     the prediction (ties count against it). With ``heads`` also the position RMSE [cm] and the
     in-hand accuracy over both frames of every transition.
@@ -270,7 +282,7 @@ def evaluate_transitions(ens: VectorizedEnsemble, frames: Frames, idx: torch.Ten
         chunk = idx[s : s + cfg.eval_batch]
         n = len(chunk)
         tb = member_batch(frames, chunk.unsqueeze(0).expand(m, -1), dtype)
-        perm = torch.roll(torch.arange(n, device=tb.obs.device), 1).expand(m, -1)
+        perm = eval_negatives(n, seed=s).to(tb.obs.device).expand(m, -1)
         loss, terms = ens.loss(tb.obs, tb.action, tb.next_obs, perm=perm)
         z_both = ens.encode(torch.cat([tb.obs, tb.next_obs], dim=1))
         z, z_next = z_both.split([n, n], dim=1)

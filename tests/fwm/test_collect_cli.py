@@ -1,4 +1,5 @@
-"""``fwm collect`` end to end: usage errors, a killed collection resumed, Ray workers."""
+"""``fwm collect`` end to end: usage errors, a killed collection resumed, Ray workers on an
+embedded cluster and on a two-node cluster joined by address."""
 
 from __future__ import annotations
 
@@ -99,6 +100,25 @@ def test_two_ray_workers_make_the_same_shards(uninterrupted, tmp_path):
     assert summary["run"]["inline"] is False and summary["run"]["devices"] == ["cpu", "cpu"]
     assert summary["run"]["cluster"]["embedded"] is True
     assert open_dataset(out).manifest["counts"] == open_dataset(uninterrupted).manifest["counts"]
+    assert _shards(out) == _shards(uninterrupted)
+
+
+def test_a_two_node_cluster_joined_by_address_makes_the_same_shards(uninterrupted, tmp_path):
+    from ray.cluster_utils import Cluster
+
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+    try:
+        cluster.add_node(num_cpus=1)
+        cluster.wait_for_nodes()
+        out, address = tmp_path / "two_nodes", cluster.address
+        proc = _fwm("collect", *EVAL_SET, "--workers", "2", "--address", address,
+                    "--out", str(out))
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    finally:
+        cluster.shutdown()
+    joined = json.loads((out / "summary.json").read_text())["run"]["cluster"]
+    assert joined["embedded"] is False and joined["address"] == address
+    assert joined["nodes"] == 2 and joined["resources"]["CPU"] == 2.0
     assert _shards(out) == _shards(uninterrupted)
 
 

@@ -24,6 +24,7 @@ from training.evaluate import position_metrics
 from training.train import (
     TrainConfig,
     dataset_episode_of_transition,
+    eval_negatives,
     member_seed,
     plan_group_workers,
     resolve_model_config,
@@ -251,3 +252,13 @@ def test_worker_plans_share_gpus_in_fractions():
     assert cpu == [WorkerSpec(0, 8.0, 0.0, "cpu"), WorkerSpec(1, 8.0, 0.0, "cpu")]
     with pytest.raises(ValueError):
         plan_group_workers(TrainConfig(workers=4), 4, {"CPU": 2.0})
+
+
+def test_held_out_negatives_are_a_fixed_derangement_not_the_neighbour():
+    for n in (2, 7, 256):
+        perm = eval_negatives(n, seed=3)
+        assert sorted(perm.tolist()) == list(range(n))
+        assert (perm != torch.arange(n)).all()
+        assert torch.equal(perm, eval_negatives(n, seed=3))
+    neighbours = (eval_negatives(256) == torch.roll(torch.arange(256), 1)).float().mean()
+    assert neighbours < 0.05

@@ -10,7 +10,9 @@ Two measurements, each run through the real CLI (``python -m fwm``, an embedded 
   and epochs: wall time to the fixed number of epochs, and whether every member's loss curves
   equal its run with the fewest workers: the held-out losses of every epoch (from the
   checkpoints' histories) and the TensorBoard training scalars ``losses/total``, as the largest
-  absolute and relative differences over members and steps.
+  absolute and relative differences over members and steps. In float32 the groups' different
+  shapes (one vectorised group of M members vs smaller ones) change the rounding, which Adam
+  and training amplify; ``--dtype float64`` shows whether the curves agree up to that.
 
 On a multi-GPU host each worker takes one GPU (``--device cuda``); on a CPU machine each takes
 CPU cores, which shows the same mechanics at toy sizes. Rows are printed as tables and the JSON
@@ -69,7 +71,7 @@ def train(root: Path, data: str, args: argparse.Namespace, workers: int) -> dict
     fwm("train", "--data", data, "--ensemble", str(args.ensemble), "--workers", str(workers),
         "--epochs", str(args.epochs), "--heads-epochs", "1", "--batch-size",
         str(args.batch_size), "--seed", str(args.seed), "--device", args.device,
-        "--out", str(run), "--overwrite")
+        "--dtype", args.dtype, "--out", str(run), "--overwrite")
     s = json.loads((run / "summary.json").read_text())
     return dict(workers=workers, groups=s["groups"], wall_s=s["wall_s"],
                 member_samples_per_s=s["member_samples_per_s"], run=str(run))
@@ -97,24 +99,25 @@ def member_curves(run: str) -> dict[int, dict[str, list[float]]]:
 
 
 def compare(base: str, other: str) -> dict:
-    """Largest absolute and relative differences between the members' curves of two runs."""
+    """Largest absolute and relative differences between the members' curves of two runs, for
+    the training loss (``losses/total``) and the held-out numbers (``eval/*``) separately."""
     a, b = member_curves(base), member_curves(other)
     if a.keys() != b.keys():
         raise RuntimeError(f"members differ: {sorted(a)} vs {sorted(b)}")
-    worst_abs = worst_rel = 0.0
-    points = 0
+    out = {kind: dict(max_abs_diff=0.0, max_rel_diff=0.0, points=0) for kind in ("train", "eval")}
     for m in a:
         if a[m].keys() != b[m].keys():
             raise RuntimeError(f"member {m}: curves {sorted(a[m])} vs {sorted(b[m])}")
         for k in a[m]:
             if len(a[m][k]) != len(b[m][k]):
                 raise RuntimeError(f"member {m} {k}: {len(a[m][k])} vs {len(b[m][k])} points")
+            row = out["eval" if k.startswith("eval/") else "train"]
             for x, y in zip(a[m][k], b[m][k], strict=True):
                 d = abs(x - y)
-                worst_abs = max(worst_abs, d)
-                worst_rel = max(worst_rel, d / max(abs(x), 1e-12))
-                points += 1
-    return dict(max_abs_diff=worst_abs, max_rel_diff=worst_rel, points=points)
+                row["max_abs_diff"] = max(row["max_abs_diff"], d)
+                row["max_rel_diff"] = max(row["max_rel_diff"], d / max(abs(x), 1e-12))
+                row["points"] += 1
+    return out
 
 
 def tables(result: dict) -> str:
@@ -126,13 +129,14 @@ def tables(result: dict) -> str:
                      f"{r['transitions_per_s']:.2f} | {r['camera_frames_per_s']:.1f} | "
                      f"{r['efficiency']:.2f} | {r['bottleneck']} |")
     lines += ["", "| workers | members per worker | wall s | speed-up | member-samples/s | "
-              "max abs diff | max rel diff |", "| ---: | --- | ---: | ---: | ---: | ---: | ---: |"]
+              "training loss: max rel diff | held-out: max rel diff |",
+              "| ---: | --- | ---: | ---: | ---: | ---: | ---: |"]
     for r in result["train"]:
         groups = "/".join(str(len(g)) for g in r["groups"])
         same = r.get("same_as_base") or {}
+        diffs = [f"{same[k]['max_rel_diff']:.1e}" if k in same else "-" for k in ("train", "eval")]
         lines.append(f"| {r['workers']} | {groups} | {r['wall_s']:.1f} | {r['speedup']:.2f} | "
-                     f"{r['member_samples_per_s'] or 0:.0f} | "
-                     f"{same.get('max_abs_diff', 0.0):.2e} | {same.get('max_rel_diff', 0.0):.2e} |")
+                     f"{r['member_samples_per_s'] or 0:.0f} | {diffs[0]} | {diffs[1]} |")
     return "\n".join(lines)
 
 
@@ -149,6 +153,7 @@ def main() -> None:
     p.add_argument("--epochs", type=int, default=2)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--dtype", default="float32", help="float32, or float64 for an exact check")
     p.add_argument("--data", help="train on this dataset (default: the largest collection's)")
     p.add_argument("--skip-collect", action="store_true", help="only the training measurement")
     p.add_argument("--keep", help="keep datasets and runs under this directory")

@@ -45,6 +45,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--val-fraction", type=float,
                     help="fraction of episodes held out for evaluation (default 0.05)")
     tr.add_argument("--log-every", type=int, help="steps between TensorBoard scalars (50)")
+    tr.add_argument("--dtype", help="float32 (default) or float64 (for exact comparisons)")
     tr.add_argument("--inline", action="store_true",
                     help="train the groups one after another in this process, without Ray")
     tr.add_argument("--resume", action="store_true", help="continue the run in --out")
@@ -76,7 +77,7 @@ def _train_config(args: argparse.Namespace):
                  epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                  device=args.device, address=args.address, ablation=args.ablation,
                  heads_epochs=args.heads_epochs, val_fraction=args.val_fraction,
-                 log_every=args.log_every)
+                 log_every=args.log_every, dtype=args.dtype)
     model = {k: v for k, v in (("latent_dim", args.latent_dim), ("hidden_dim", args.hidden_dim))
              if v is not None}
     if args.resume and args.overwrite:
@@ -91,6 +92,8 @@ def _train_config(args: argparse.Namespace):
             check_positive(f"--{name.replace('_', '-')}", value)
     if args.heads_epochs is not None:
         check_positive("--heads-epochs", args.heads_epochs, 0)
+    if args.dtype is not None and args.dtype not in ("float32", "float64"):
+        raise UsageError(f"--dtype must be float32 or float64, got {args.dtype!r}")
     if args.lr is not None and not args.lr > 0:
         raise UsageError(f"--lr must be > 0, got {args.lr}")
     if args.val_fraction is not None and not 0 <= args.val_fraction < 1:

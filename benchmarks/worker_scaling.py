@@ -121,14 +121,16 @@ def compare(base: str, other: str) -> dict:
 
 
 def tables(result: dict) -> str:
-    """The collection and training rows as Markdown tables."""
-    lines = ["| workers | transitions | wall s | transitions/s | camera frames/s | efficiency "
-             "| bottleneck |", "| ---: | ---: | ---: | ---: | ---: | ---: | --- |"]
-    for r in result["collect"]:
-        lines.append(f"| {r['workers']} | {r['transitions']} | {r['wall_s']:.1f} | "
-                     f"{r['transitions_per_s']:.2f} | {r['camera_frames_per_s']:.1f} | "
-                     f"{r['efficiency']:.2f} | {r['bottleneck']} |")
-    lines += ["", "| workers | members per worker | wall s | speed-up | member-samples/s | "
+    """The collection (if measured) and training rows as Markdown tables."""
+    lines = []
+    if result["collect"]:
+        lines += ["| workers | transitions | wall s | transitions/s | camera frames/s | "
+                  "efficiency | bottleneck |", "| ---: | ---: | ---: | ---: | ---: | ---: | --- |"]
+        lines += [f"| {r['workers']} | {r['transitions']} | {r['wall_s']:.1f} | "
+                  f"{r['transitions_per_s']:.2f} | {r['camera_frames_per_s']:.1f} | "
+                  f"{r['efficiency']:.2f} | {r['bottleneck']} |" for r in result["collect"]]
+        lines.append("")
+    lines += ["| workers | members per worker | wall s | speed-up | member-samples/s | "
               "training loss: max rel diff | held-out: max rel diff |",
               "| ---: | --- | ---: | ---: | ---: | ---: | ---: |"]
     for r in result["train"]:
@@ -178,8 +180,9 @@ def main() -> None:
     if not args.skip_collect:
         for n in counts:
             row = collect(root, args, n)
-            base = result["collect"][0]["transitions_per_s"] if result["collect"] else None
-            row["efficiency"] = row["transitions_per_s"] / (n * (base or row["transitions_per_s"]))
+            base = result["collect"][0] if result["collect"] else row
+            row["efficiency"] = (row["transitions_per_s"] / n) / (
+                base["transitions_per_s"] / base["workers"])
             result["collect"].append(row)
             save()
             print(f"collect: {n} workers {row['transitions_per_s']:.2f} transitions/s", flush=True)

@@ -25,9 +25,11 @@ TMP_PREFIX = ".tmp-"
 def deferred_sigint() -> Iterator[None]:
     """Hold back SIGINT for the duration of the block, then deliver it to the previous handler.
 
-    Signals are only delivered to the main thread, so elsewhere this does nothing.
+    Signals are only delivered to the main thread, so elsewhere this does nothing; so it does
+    where SIGINT's handler was not installed from Python (it could not be put back).
     """
-    if threading.current_thread() is not threading.main_thread():
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is None):
         yield
         return
     received: list[tuple[int, Any]] = []

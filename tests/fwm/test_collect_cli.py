@@ -30,6 +30,19 @@ def _shards(path: Path) -> list[tuple[int, str, int]]:
             for s in json.loads((path / "manifest.json").read_text())["shards"]]
 
 
+def _collect_until_a_shard_is_written(out: Path) -> subprocess.Popen:
+    """Start ``fwm collect EVAL_SET --out OUT``; return it, still running, once a shard is in."""
+    proc = subprocess.Popen([sys.executable, "-m", "fwm", "collect", *EVAL_SET, "--out",
+                             str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 600
+    while time.time() < deadline and proc.poll() is None:
+        if (out / "manifest.json").exists() and _shards(out):
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, "finished before a shard could be interrupted"
+    return proc
+
+
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("collect") / "full"
@@ -72,14 +85,7 @@ def test_existing_dataset_is_kept_unless_overwrite_or_resume(uninterrupted):
 
 def test_killed_collection_resumes_to_the_same_dataset(uninterrupted, tmp_path):
     out = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "fwm", "collect", *EVAL_SET, "--out",
-                             str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    deadline = time.time() + 600
-    while time.time() < deadline and proc.poll() is None:
-        if (out / "manifest.json").exists() and _shards(out):
-            break
-        time.sleep(0.2)
-    assert proc.poll() is None, "finished before it could be killed"
+    proc = _collect_until_a_shard_is_written(out)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert 1 <= len(_shards(out)) < 3
@@ -124,14 +130,7 @@ def test_a_two_node_cluster_joined_by_address_makes_the_same_shards(uninterrupte
 
 def test_ctrl_c_keeps_finished_shards_and_says_so(tmp_path):
     out = tmp_path / "interrupted"
-    proc = subprocess.Popen([sys.executable, "-m", "fwm", "collect", *EVAL_SET, "--out",
-                             str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 600
-    while time.time() < deadline and proc.poll() is None:
-        if (out / "manifest.json").exists() and _shards(out):
-            break
-        time.sleep(0.2)
-    assert proc.poll() is None, "finished before it could be interrupted"
+    proc = _collect_until_a_shard_is_written(out)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 130, err[-2000:]

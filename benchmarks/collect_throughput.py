@@ -32,7 +32,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from sim.collect import STAGES, CollectConfig, run_collection, simulator, validate
+from dataset.collect import STAGES, CollectConfig, run_collection, simulator, validate
 
 
 def gpu_memory(device: str) -> dict[str, float] | None:

@@ -15,7 +15,7 @@ import time
 
 import warp as wp
 
-from sim.rollout import RolloutConfig, run_rollout
+from dataset.rollout import RolloutConfig, run_rollout
 from sim.tasks import tasks_for
 
 

@@ -47,12 +47,12 @@ def batch_source(args: argparse.Namespace, device: torch.device,
                  ) -> tuple[Callable[[torch.Tensor], object], int, int]:
     """``(get_batch(idx (M, B)) -> TransitionBatch, pool size, objects)``."""
     if args.data:
-        from sim.dataset import open_dataset
+        from dataset.format import open_dataset
 
         frames = open_dataset(args.data, verify=False).load_frames(device)
         return (lambda idx: member_batch(frames, idx, torch.float32),
                 frames.num_transitions, int(frames.crops.shape[1]))
-    from sim.dataset import TransitionBatch
+    from dataset.format import TransitionBatch
 
     g = torch.Generator().manual_seed(0)
     pool, k = 2 * args.batch_size, args.objects

@@ -14,7 +14,7 @@ it loads with ``torch.load(..., weights_only=True)``:
 - ``model`` (the group's :class:`training.ensemble.VectorizedEnsemble` state dict), ``optimizer``
   and ``heads_optimizer`` (Adam state dicts), ``history`` (per-epoch numbers, a list of dicts).
 
-Writes go through :func:`sim.fileio.atomic_open` (temporary file, fsync, ``os.replace``; a
+Writes go through :func:`dataset.fileio.atomic_open` (temporary file, fsync, ``os.replace``; a
 Ctrl-C waits until the file is in place), so a crash leaves either the old or the new
 checkpoint, never a torn one. A file that is truncated or corrupt anyway gives
 :class:`CheckpointError` naming it.
@@ -28,7 +28,7 @@ from typing import Any
 
 import torch
 
-from sim.fileio import atomic_open
+from dataset.fileio import atomic_open
 from training.ensemble import VectorizedEnsemble
 from training.model import ModelConfig
 

@@ -30,8 +30,8 @@ from typing import Any
 import torch
 from tqdm import tqdm
 
-from sim.dataset import Dataset, DatasetError, Frames, RankingSet, normalize_action, open_dataset
-from sim.fileio import atomic_write_text
+from dataset.format import Dataset, DatasetError, Frames, RankingSet, normalize_action, open_dataset
+from dataset.fileio import atomic_write_text
 from training.checkpoint import load_ensemble
 from training.ensemble import VectorizedEnsemble
 from training.metrics import (

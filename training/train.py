@@ -67,8 +67,8 @@ from cluster.runtime import (
     run_tasks,
     shutdown_ray,
 )
-from sim.dataset import Dataset, DatasetError, Frames, TransitionBatch, open_dataset
-from sim.fileio import atomic_write_text
+from dataset.format import Dataset, DatasetError, Frames, TransitionBatch, open_dataset
+from dataset.fileio import atomic_write_text
 from training.checkpoint import (
     canonical,
     group_checkpoint_path,
@@ -120,7 +120,7 @@ class TrainConfig:
     """One ``fwm train`` run."""
 
     data: str = ""
-    """Training dataset directory (kind "transitions", :mod:`sim.dataset`)."""
+    """Training dataset directory (kind "transitions", :mod:`dataset.format`)."""
     out: str = "runs/train"
     ensemble: int = 1
     """Members trained."""

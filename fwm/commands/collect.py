@@ -59,7 +59,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 def collect(args: argparse.Namespace) -> int:
     """Run ``fwm collect``."""
-    from sim.collect import CollectConfig, CollectError, run_collection
+    from dataset.collect import CollectConfig, CollectError, run_collection
 
     check_device(args.device)
     unit = "examples" if args.ranking else ("episodes" if args.episodes is not None

@@ -1,4 +1,4 @@
-"""``fwm data info|show``: inspect datasets written by :class:`sim.dataset.DatasetWriter`.
+"""``fwm data info|show``: inspect datasets written by :class:`dataset.format.DatasetWriter`.
 
 ``info`` prints what a dataset holds (counts, tasks, size per transition) after checking its
 manifest and shards; ``show`` draws a few transitions (or ranking examples) as PNGs: per frame
@@ -41,7 +41,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 
 def _open(path: str, verify: bool = True):
-    from sim.dataset import DatasetError, open_dataset
+    from dataset.format import DatasetError, open_dataset
 
     try:
         return open_dataset(path, verify=verify)
@@ -51,9 +51,9 @@ def _open(path: str, verify: bool = True):
 
 # ------------------------------------------------------------------------------ info
 def dataset_info(ds) -> dict:
-    """What ``fwm data info`` reports about an opened :class:`sim.dataset.Dataset`: the
+    """What ``fwm data info`` reports about an opened :class:`dataset.format.Dataset`: the
     manifest's counts plus per-task counts read from the shards' small arrays."""
-    from sim.dataset import DatasetError
+    from dataset.format import DatasetError
 
     per_task = {name: dict(frames=0, transitions=0, episodes=0, goal_episodes=0, examples=0)
                 for name in ds.tasks}
@@ -235,7 +235,7 @@ def _pick(counts: list[int], n: int, seed: int) -> list[tuple[int, int]]:
 def _show_transitions(ds, picks: list[tuple[int, int]], out: Path) -> list[str]:
     import cv2
 
-    from sim.dataset import OBJECT_FIELDS
+    from dataset.format import OBJECT_FIELDS
 
     written, cache = [], {}
     for pos, row in picks:
@@ -264,7 +264,7 @@ def _show_transitions(ds, picks: list[tuple[int, int]], out: Path) -> list[str]:
 def _show_ranking(ds, picks: list[tuple[int, int]], out: Path) -> list[str]:
     import cv2
 
-    from sim.dataset import OBJECT_FIELDS
+    from dataset.format import OBJECT_FIELDS
 
     written, cache = [], {}
     for pos, row in picks:
@@ -290,7 +290,7 @@ def _show_ranking(ds, picks: list[tuple[int, int]], out: Path) -> list[str]:
 
 def show_command(args: argparse.Namespace) -> int:
     """Run ``fwm data show``."""
-    from sim.dataset import DatasetError
+    from dataset.format import DatasetError
 
     check_positive("--n", args.n)
     ds = _open(args.dir, verify=False)

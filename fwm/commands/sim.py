@@ -34,7 +34,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 def rollout(args: argparse.Namespace) -> int:
     """Run ``fwm sim rollout``."""
-    from sim.rollout import RolloutConfig, run_rollout
+    from dataset.rollout import RolloutConfig, run_rollout
     from sim.tasks import get_task
 
     if args.env not in ENVS:

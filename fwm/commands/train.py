@@ -118,7 +118,7 @@ def _train_config(args: argparse.Namespace):
 
 def train_command(args: argparse.Namespace) -> int:
     """Run ``fwm train``."""
-    from sim.dataset import DatasetError
+    from dataset.format import DatasetError
     from training.checkpoint import CheckpointError
     from training.train import train
 
@@ -138,7 +138,7 @@ def train_command(args: argparse.Namespace) -> int:
 
 def evaluate_command(args: argparse.Namespace) -> int:
     """Run ``fwm evaluate``."""
-    from sim.dataset import DatasetError
+    from dataset.format import DatasetError
     from training.checkpoint import CheckpointError
     from training.evaluate import EvaluateConfig, evaluate_run
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from sim.dataset import open_dataset
+from dataset.format import open_dataset
 
 EVAL_SET = ("--env", "shapes", "--split", "zero_shot", "--tasks", "1b1r", "--policy", "optimal",
             "--episodes", "3", "--shard-episodes", "1", "--worlds", "2", "--seed", "5")

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from fwm.commands.data import SCALE, frame_panel
-from sim.dataset import OBJECT_FIELDS, DatasetWriter, concat_frames, frame_arrays, shard_name
+from dataset.format import OBJECT_FIELDS, DatasetWriter, concat_frames, frame_arrays, shard_name
 from sim.env import BatchedEnv, EnvConfig
 from sim.experts import make_policy
 from sim.observation import FactoredObserver
@@ -140,7 +140,7 @@ def test_show_writes_pictures_of_transitions(datasets, tmp_path):
 
 
 def test_frame_panel_shows_the_preview_and_the_boxes(datasets):
-    from sim.dataset import open_dataset
+    from dataset.format import open_dataset
 
     ds = open_dataset(datasets[0])
     a = ds.read_shard(0)

@@ -1,4 +1,4 @@
-"""Tiny datasets collected with the real simulator (:mod:`sim.collect`) for the training tests.
+"""Tiny datasets collected with the real simulator (:mod:`dataset.collect`) for the training tests.
 
 Each is built once per test session under pytest's base temporary directory and reused by every
 test module asking for it (``collected(base, name)``). ``tests/fwm/test_train_cli.py`` makes
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from sim.collect import CollectConfig, run_collection
+from dataset.collect import CollectConfig, run_collection
 
 SPECS: dict[str, dict] = {
     # 64 transitions of the Cubes data policy on the training task (stack4)

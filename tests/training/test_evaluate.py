@@ -8,7 +8,7 @@ import pytest
 import torch
 from collected import collected
 
-from sim.dataset import normalize_action, open_dataset
+from dataset.format import normalize_action, open_dataset
 from training.checkpoint import load_ensemble
 from training.evaluate import EvaluateConfig, evaluate_run, position_metrics, ranking_metrics
 from training.report import aggregate, figure, markdown, report

@@ -12,7 +12,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import training.train as train_module
 from cluster.runtime import WorkerSpec
-from sim.dataset import open_dataset
+from dataset.format import open_dataset
 from training.checkpoint import (
     CheckpointError,
     group_checkpoint_path,

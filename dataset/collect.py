@@ -1,5 +1,5 @@
 """Data collection (``fwm collect``): training transitions, evaluation trajectories and the
-paper's action-ranking sets, written as :mod:`sim.dataset` shards, on one process or on Ray.
+paper's action-ranking sets, written as :mod:`dataset.format` shards, on one process or on Ray.
 
 The work is cut into *shard jobs*. Shard ``i`` has its own seed, derived from ``(seed, i)``, and
 a fixed size (``shard_size``, the last one smaller so the total is exact), so its content depends
@@ -24,7 +24,7 @@ observes them with :class:`sim.observation.FactoredObserver`:
   reach the goal again (its final frame is the example's goal), each perturbed one must not
   and must stay stable (otherwise its noise is re-drawn, for up to ``max_resample`` rounds).
 
-The driver writes shards through :class:`sim.dataset.DatasetWriter` as jobs finish, so an
+The driver writes shards through :class:`dataset.format.DatasetWriter` as jobs finish, so an
 interrupted collection keeps every finished shard and ``resume`` runs only the missing ones.
 """
 
@@ -53,7 +53,7 @@ from cluster.runtime import (
     run_tasks,
 )
 from sim.blocks import WORKSPACE_X, WORKSPACE_Y
-from sim.dataset import (
+from dataset.format import (
     MANIFEST,
     DatasetError,
     DatasetWriter,
@@ -62,7 +62,7 @@ from sim.dataset import (
 )
 from sim.env import BatchedEnv, EnvConfig
 from sim.experts import POLICIES, make_policy
-from sim.fileio import atomic_write_text
+from dataset.fileio import atomic_write_text
 from sim.observation import FactoredObserver, ObservationConfig
 from sim.scene import SceneConfig
 from sim.tasks import (

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from sim.collect import (
+from dataset.collect import (
     CollectConfig,
     CollectError,
     plan_shards,
@@ -16,7 +16,7 @@ from sim.collect import (
     shard_seeds,
     validate,
 )
-from sim.dataset import open_dataset
+from dataset.format import open_dataset
 from sim.env import BatchedEnv, EnvConfig
 from sim.observation import FactoredObserver
 from sim.tasks import default_kinds, get_task, goal_reached

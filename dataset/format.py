@@ -80,7 +80,7 @@ import torch
 from tqdm import tqdm
 
 from sim.blocks import WORKSPACE_X, WORKSPACE_Y
-from sim.fileio import TMP_PREFIX, atomic_open, atomic_write_bytes
+from dataset.fileio import TMP_PREFIX, atomic_open, atomic_write_bytes
 from sim.observation import (
     CHANNELS_PER_VIEW,
     SIDE_VIEWS,

@@ -3,7 +3,7 @@ import signal
 
 import pytest
 
-from sim.fileio import TMP_PREFIX, atomic_open, atomic_write_text, deferred_sigint
+from dataset.fileio import TMP_PREFIX, atomic_open, atomic_write_text, deferred_sigint
 
 
 def test_a_ctrl_c_during_a_write_lands_after_the_file_is_complete(tmp_path):

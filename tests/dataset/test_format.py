@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from sim.dataset import (
+from dataset.format import (
     MANIFEST,
     SCHEMA_VERSION,
     TMP_PREFIX,

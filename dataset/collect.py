@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
@@ -43,15 +42,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from cluster.runtime import (
-    RayConfig,
-    WorkerSpec,
-    init_ray,
-    plan_workers,
-    report_progress,
-    resolve_address,
-    run_tasks,
-)
+from cluster.driver import WorkerSpec, plan_workers, report_progress, run_jobs
 from sim.blocks import WORKSPACE_X, WORKSPACE_Y
 from dataset.format import (
     MANIFEST,
@@ -739,19 +730,12 @@ def run_collection(cfg: CollectConfig, progress: bool = True) -> dict:
         raise CollectError(str(err)) from None
     done = writer.completed_shards()
     jobs = [j for j in plan_shards(cfg) if j.index not in done]
-    inline = cfg.workers == 1 and resolve_address(RayConfig(address=cfg.address)) is None
-    device = "cuda" if cfg.device.startswith("cuda") else "cpu"
-    if inline:
-        specs = [WorkerSpec(0, float(os.cpu_count() or 1), 1.0 if device == "cuda" else 0.0,
-                            device)]
-        jobs = [ShardJob(j.index, j.target, j.config, cfg.device) for j in jobs]
-        cluster = None
-    else:
-        try:
-            cluster = init_ray(RayConfig(address=cfg.address))
-            specs = plan_workers(cfg.workers, cfg.gpu_per_worker, device=device)
-        except (ValueError, ConnectionError) as err:
-            raise CollectError(f"Ray: {err}") from None
+    try:
+        plan = plan_workers(cfg.workers, device=cfg.device, gpu_per_worker=cfg.gpu_per_worker,
+                            jobs=len(jobs), address=cfg.address)
+    except ValueError as err:
+        raise CollectError(str(err)) from None
+    inline, specs, cluster = plan.inline, plan.workers, plan.cluster
     totals: dict = defaultdict(float)
     write_s = [0.0]
     written: list[dict] = []
@@ -770,10 +754,10 @@ def run_collection(cfg: CollectConfig, progress: bool = True) -> dict:
     start = time.perf_counter()
     interrupted = False
     try:
-        run_tasks(collect_shard, jobs, specs, desc=f"collect {cfg.env}/{cfg.split}",
-                  on_result=write, progress=lambda r: r["count"],
-                  total=sum(j.target for j in jobs), unit=cfg.unit[:-1],
-                  show_progress=progress, inline=inline)
+        run_jobs(collect_shard, jobs, plan, desc=f"collect {cfg.env}/{cfg.split}",
+                 on_result=write, progress=lambda r: r["count"],
+                 total=sum(j.target for j in jobs), progress_unit=cfg.unit[:-1],
+                 show_progress=progress)
     except KeyboardInterrupt:
         interrupted = True
     wall = time.perf_counter() - start

@@ -47,9 +47,7 @@ import json
 import math
 import os
 import shutil
-import threading
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -57,18 +55,11 @@ from typing import Any
 import numpy as np
 import torch
 from torch.utils.tensorboard import SummaryWriter
-from tqdm import tqdm
 
-from cluster.runtime import (
-    RayConfig,
-    WorkerSpec,
-    init_ray,
-    plan_workers,
-    run_tasks,
-    shutdown_ray,
-)
-from dataset.format import Dataset, DatasetError, Frames, TransitionBatch, open_dataset
+from cluster.driver import WorkerPlan, WorkerSpec, plan_workers, report_progress, run_jobs
+from cluster.runtime import shutdown_ray
 from dataset.fileio import atomic_write_text
+from dataset.format import Dataset, DatasetError, Frames, TransitionBatch, open_dataset
 from training.checkpoint import (
     canonical,
     group_checkpoint_path,
@@ -111,7 +102,7 @@ FAULT_ENV = "FWM_FAULT_EXIT"
 """``G:E``: group G's worker calls ``os._exit`` after its epoch-E checkpoint (once per run)."""
 
 RESUMABLE_KEYS = ("epochs", "heads_epochs", "workers", "device", "address", "out", "resume",
-                  "overwrite", "inline", "log_every", "max_retries", "progress")
+                  "overwrite", "log_every", "max_retries", "progress")
 """TrainConfig fields that may change when a run is resumed (all others must match)."""
 
 
@@ -152,8 +143,6 @@ class TrainConfig:
     """``float32``, or ``float64`` (exact comparisons)."""
     max_retries: int = 3
     """Re-runs of a group whose worker died."""
-    inline: bool = False
-    """Run the groups one after another in this process, without Ray."""
     resume: bool = False
     overwrite: bool = False
     progress: bool = True
@@ -325,24 +314,6 @@ def train_step(ens: VectorizedEnsemble, opt: torch.optim.Optimizer, batch: Trans
     return loss.detach(), terms
 
 
-class ProgressFile:
-    """``RUN/progress/group_GGG.json``: how far a group is, in epochs (training + heads)."""
-
-    def __init__(self, run: Path, group: int, members: list[int], total_epochs: int):
-        self.path = run / "progress" / f"group_{group:03d}.json"
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.info = {"group": group, "members": members, "total_epochs": total_epochs}
-        self.last = 0.0
-
-    def update(self, epochs_done: float, force: bool = False) -> None:
-        """Record ``epochs_done`` (written at most once per second unless ``force``)."""
-        now = time.monotonic()
-        if not force and now - self.last < 1.0:
-            return
-        self.last = now
-        atomic_write_text(self.path, json.dumps({**self.info, "epochs_done": epochs_done}))
-
-
 def _maybe_inject_fault(run: Path, group: int, epoch: int) -> None:
     """The :data:`FAULT_ENV` test hook: exit hard once, right after a checkpoint."""
     spec = os.environ.get(FAULT_ENV)
@@ -404,7 +375,7 @@ def train_group(cfg: TrainConfig, group: int, members: list[int],
         heads_epoch = 0
     writers = [SummaryWriter(str(run / "tensorboard" / f"member_{m:03d}"),
                              purge_step=step + 1 if step else None) for m in members]
-    progress = ProgressFile(run, group, members, cfg.epochs + cfg.heads_epochs)
+    report_progress(len(members) * (epoch + heads_epoch))  # done before this job
 
     def save() -> None:
         for w in writers:
@@ -450,13 +421,12 @@ def train_group(cfg: TrainConfig, group: int, members: list[int],
                     log("charts", [{"learning_rate": opt.param_groups[0]["lr"],
                                     "samples_per_s": rate}] * len(members))
                     sums, n_sum, t_log = {}, 0, time.perf_counter()
-                progress.update(epoch + (b + 1) / n_batches)
+                report_progress(len(members) / n_batches)
             rows = evaluate_transitions(ens, frames, eval_t, cfg, heads=False)
             log("eval", rows)
             epoch += 1
             history.append({"epoch": epoch, "step": step, "eval": rows})
             save()
-            progress.update(epoch, force=True)
             _maybe_inject_fault(run, group, epoch)
         # ---- 2. in-hand classifier and position decoder on the frozen model
         while heads_epoch < cfg.heads_epochs:
@@ -481,14 +451,13 @@ def train_group(cfg: TrainConfig, group: int, members: list[int],
                     log("losses", [{"in_hand_bce": float(bce[i].detach()),
                                     "position_mse_cm2": float(mse_cm2[i].detach())}
                                    for i in range(len(members))])
-                progress.update(cfg.epochs + heads_epoch + (b + 1) / n_batches)
+                report_progress(len(members) / n_batches)
             heads_epoch += 1
             rows = evaluate_transitions(ens, frames, eval_t, cfg, heads=True)
             log("eval", [{k: r[k] for k in ("position_rmse_cm", "in_hand_accuracy")}
                          for r in rows])
             history.append({"heads_epoch": heads_epoch, "step": step, "eval": rows})
             save()
-            progress.update(cfg.epochs + heads_epoch, force=True)
     finally:
         for w in writers:
             w.close()
@@ -507,23 +476,6 @@ def _group_job(payload: dict[str, Any], spec: WorkerSpec) -> dict[str, Any]:
     """One Ray job: train the payload's group on the worker's device."""
     cfg = TrainConfig(**payload["config"])
     return train_group(cfg, payload["group"], payload["members"], device=spec.device)
-
-
-def plan_group_workers(cfg: TrainConfig, jobs: int, resources: dict[str, float],
-                       ) -> list[WorkerSpec]:
-    """Worker specs for ``min(cfg.workers, jobs)`` workers on the cluster's ``resources``.
-
-    CUDA: one GPU each, or an equal fraction of the GPUs when there are more workers than
-    GPUs (several groups share a card). CPU: the cluster's cores split evenly.
-    """
-    k = min(cfg.workers, jobs)
-    if cfg.device == "cuda":
-        gpus = float(resources.get("GPU", 0.0))
-        per = None if k <= gpus or gpus <= 0 else math.floor(gpus / k * 1e4) / 1e4
-        return plan_workers(k, gpu_per_worker=per, device="cuda", resources=resources)
-    specs = plan_workers(k, device="cpu", resources=resources)
-    cpus = max(1.0, float(int(resources.get("CPU", 1.0) // k)))
-    return [dataclasses.replace(s, num_cpus=cpus) for s in specs]
 
 
 def resume_config(run: str | Path, **given: Any) -> TrainConfig:
@@ -549,47 +501,11 @@ def resume_config(run: str | Path, **given: Any) -> TrainConfig:
 
 def _clear_outputs(run: Path) -> None:
     """Remove what an earlier run wrote into ``run`` (for ``overwrite``)."""
-    for name in ("checkpoints", "tensorboard", "progress"):
+    for name in ("checkpoints", "tensorboard"):
         if (run / name).exists():
             shutil.rmtree(run / name)
     for name in ("config.json", "summary.json", "metrics.json"):
         (run / name).unlink(missing_ok=True)
-
-
-def _progress_bar(run: Path, total: float, enabled: bool) -> Callable[[], None]:
-    """A tqdm bar over member-epochs fed from the groups' progress files; returns its stop."""
-    stop = threading.Event()
-
-    def poll() -> None:
-        bar = tqdm(total=total, unit="member-epoch", desc="train", dynamic_ncols=True,
-                   bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} [{elapsed}<{remaining}]")
-        def update() -> None:
-            done = 0.0
-            for p in (run / "progress").glob("group_*.json"):
-                try:
-                    info = json.loads(p.read_text())
-                except (OSError, json.JSONDecodeError):
-                    continue
-                done += info["epochs_done"] * len(info["members"])
-            bar.n = min(done, total)
-            bar.refresh()
-
-        update()
-        while not stop.wait(1.0):
-            update()
-        update()
-        bar.close()
-
-    if not enabled:
-        return lambda: None
-    thread = threading.Thread(target=poll, daemon=True)
-    thread.start()
-
-    def finish() -> None:
-        stop.set()
-        thread.join()
-
-    return finish
 
 
 def train(cfg: TrainConfig) -> dict[str, Any]:
@@ -600,8 +516,6 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     unusable input.
     """
     run = Path(cfg.out)
-    if cfg.device not in ("cpu", "cuda") and not (cfg.inline and cfg.device.startswith("cuda:")):
-        raise ValueError(f"device must be cpu or cuda (cuda:N only inline), got {cfg.device!r}")
     for name in ("ensemble", "workers", "epochs", "batch_size", "eval_batch", "log_every"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
@@ -643,26 +557,21 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     atomic_write_text(run / "config.json", json.dumps(canonical(resolved), indent=2))
     payloads = [{"config": asdict(cfg), "group": g, "members": grp}
                 for g, grp in enumerate(groups)]
-    stop_bar = _progress_bar(run, cfg.ensemble * (cfg.epochs + cfg.heads_epochs), cfg.progress)
     start = time.perf_counter()
     interrupted = False
     results: list[dict[str, Any]] = []
-    embedded = False
+    plan: WorkerPlan | None = None
     try:
-        if cfg.inline:
-            spec = WorkerSpec(0, float(torch.get_num_threads()), 0.0, cfg.device)
-            results = run_tasks(_group_job, payloads, [spec], inline=True, show_progress=False)
-        else:
-            info = init_ray(RayConfig(address=cfg.address))
-            embedded = info["embedded"]
-            specs = plan_group_workers(cfg, len(payloads), info["resources"])
-            results = run_tasks(_group_job, payloads, specs, max_retries=cfg.max_retries,
-                                show_progress=False)
+        plan = plan_workers(cfg.workers, device=cfg.device, jobs=len(payloads),
+                            address=cfg.address)
+        results = run_jobs(_group_job, payloads, plan, max_retries=cfg.max_retries,
+                           progress=lambda r: len(r["members"]) * (cfg.epochs + cfg.heads_epochs),
+                           total=cfg.ensemble * (cfg.epochs + cfg.heads_epochs),
+                           progress_unit="member-epoch", desc="train", show_progress=cfg.progress)
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        stop_bar()
-        if embedded:
+        if plan is not None and plan.embedded:
             shutdown_ray()
     wall = time.perf_counter() - start
     summary = {

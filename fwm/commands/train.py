@@ -46,8 +46,6 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                     help="fraction of episodes held out for evaluation (default 0.05)")
     tr.add_argument("--log-every", type=int, help="steps between TensorBoard scalars (50)")
     tr.add_argument("--dtype", help="float32 (default) or float64 (for exact comparisons)")
-    tr.add_argument("--inline", action="store_true",
-                    help="train the groups one after another in this process, without Ray")
     tr.add_argument("--resume", action="store_true", help="continue the run in --out")
     tr.add_argument("--overwrite", action="store_true", help="replace a run in --out")
     tr.set_defaults(func=train_command)
@@ -100,10 +98,7 @@ def _train_config(args: argparse.Namespace):
         raise UsageError(f"--val-fraction must be in [0, 1), got {args.val_fraction}")
     if args.device is not None:
         check_device(args.device)
-        if args.device.startswith("cuda:") and not args.inline:
-            raise UsageError("with Ray every worker gets its own GPU: use --device cuda "
-                             "(CUDA_VISIBLE_DEVICES picks the cards), or --inline")
-    common = dict(inline=args.inline, progress=_progress())
+    common = dict(progress=_progress())
     if args.resume:
         try:
             return resume_config(args.out, model=model or None, **given, **common)

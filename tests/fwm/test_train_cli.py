@@ -58,10 +58,10 @@ def test_train_on_ray_with_a_killed_worker_then_evaluate_and_report(data, tmp_pa
     assert (run / "checkpoints" / ".fault-injected-group_001").exists()
     config = json.loads((run / "config.json").read_text())
     assert config["groups"] == [[0], [1]] and config["train"]["workers"] == 2
-    # ... ending exactly where an uninterrupted run in this process ends (1 thread each)
+    # ... ending exactly where an uninterrupted run on Ray ends
     ref = tmp_path / "ref"
-    proc = _fwm("train", "--data", str(data["train"]), "--workers", "2", *SMALL, "--inline",
-                "--out", str(ref), env={"OMP_NUM_THREADS": "1"})
+    proc = _fwm("train", "--data", str(data["train"]), "--workers", "2", *SMALL,
+                "--out", str(ref))
     assert proc.returncode == 0, proc.stderr[-3000:]
     for g in (0, 1):
         a, b = _model_state(run, g), _model_state(ref, g)
@@ -104,7 +104,7 @@ def test_train_on_ray_with_a_killed_worker_then_evaluate_and_report(data, tmp_pa
 def test_ctrl_c_keeps_the_last_epoch_and_resume_finishes(data, tmp_path):
     run = tmp_path / "run"
     cmd = [sys.executable, "-m", "fwm", "train", "--data", str(data["train"]), *SMALL,
-           "--epochs", "1000", "--inline", "--out", str(run)]
+           "--epochs", "1000", "--out", str(run)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     ckpt = run / "checkpoints" / "group_000.pt"
     deadline = time.monotonic() + 600

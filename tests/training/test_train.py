@@ -1,5 +1,5 @@
 """The training loop on real collected data: vectorised = separate members, exact resume,
-checkpoint identity, TensorBoard summaries, the frozen-model heads, worker planning."""
+checkpoint identity, TensorBoard summaries, the frozen-model heads."""
 
 import copy
 import json
@@ -11,7 +11,6 @@ from collected import collected
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import training.train as train_module
-from cluster.runtime import WorkerSpec
 from dataset.format import open_dataset
 from training.checkpoint import (
     CheckpointError,
@@ -26,7 +25,6 @@ from training.train import (
     dataset_episode_of_transition,
     eval_negatives,
     member_seed,
-    plan_group_workers,
     resolve_model_config,
     resume_config,
     split_groups,
@@ -46,7 +44,7 @@ def train_data(tmp_path_factory):
 
 def _cfg(data, out, **kw) -> TrainConfig:
     base = dict(data=str(data), out=str(out), ensemble=2, epochs=2, batch_size=16,
-                heads_epochs=1, model=SMALL, log_every=2, inline=True, progress=False,
+                heads_epochs=1, model=SMALL, log_every=2, progress=False,
                 val_fraction=0.2)
     return TrainConfig(**{**base, **kw})
 
@@ -238,20 +236,6 @@ def test_held_out_episodes_and_groups(train_data):
     assert len(split_transitions(ep, 0.0, seed=0)[1]) == 0
     assert split_groups(20, 3) == [list(range(0, 7)), list(range(7, 14)), list(range(14, 20))]
     assert split_groups(2, 5) == [[0], [1]]
-
-
-def test_worker_plans_share_gpus_in_fractions():
-    cfg = TrainConfig(device="cuda", workers=4)
-    specs = plan_group_workers(cfg, 4, {"CPU": 16.0, "GPU": 1.0})
-    assert [s.num_gpus for s in specs] == [0.25] * 4 and all(s.device == "cuda" for s in specs)
-    specs = plan_group_workers(TrainConfig(device="cuda", workers=2), 2, {"CPU": 16, "GPU": 2})
-    assert [s.num_gpus for s in specs] == [1.0, 1.0]
-    specs = plan_group_workers(TrainConfig(device="cuda", workers=3), 3, {"CPU": 16, "GPU": 2})
-    assert sum(s.num_gpus for s in specs) <= 2.0 and len(specs) == 3
-    cpu = plan_group_workers(TrainConfig(workers=4), 2, {"CPU": 16.0})  # 2 jobs: 2 workers
-    assert cpu == [WorkerSpec(0, 8.0, 0.0, "cpu"), WorkerSpec(1, 8.0, 0.0, "cpu")]
-    with pytest.raises(ValueError):
-        plan_group_workers(TrainConfig(workers=4), 4, {"CPU": 2.0})
 
 
 def test_held_out_negatives_are_a_fixed_derangement_not_the_neighbour():

@@ -19,6 +19,10 @@ import numpy as np
 WORKSPACE_X = (0.35, 0.65)
 WORKSPACE_Y = (-0.15, 0.15)
 WORKSPACE_CENTER = (0.5 * (WORKSPACE_X[0] + WORKSPACE_X[1]), 0.0)
+WORKSPACE_LO = np.array([WORKSPACE_X[0], WORKSPACE_Y[0]])
+"""Lowest (x, y) of the workspace: actions are clipped to [WORKSPACE_LO, WORKSPACE_HI]."""
+WORKSPACE_HI = np.array([WORKSPACE_X[1], WORKSPACE_Y[1]])
+"""Highest (x, y) of the workspace."""
 LEVEL_HEIGHT = 0.03
 """Height of one level of a structure (one cube)."""
 

@@ -516,6 +516,12 @@ class BatchedEnv:
         """Current qpos of all worlds, (nworld, nq)."""
         return self.qpos.double().cpu().numpy()
 
+    def block_qpos(self) -> np.ndarray:
+        """Free-joint qpos of every block, (nworld, nobj, 7): what ``reset(block_qpos=...)``
+        takes to start from this state."""
+        cols = (self.index.obj_qpos[:, None] + np.arange(7)[None]).reshape(-1)
+        return self.world_qpos()[:, cols].reshape(self.nworld, -1, 7)
+
     def export_model_xml(self) -> str:
         """The compiled scene as MJCF, loadable by any MuJoCo to replay recorded qpos."""
         from sim.scene import build_spec

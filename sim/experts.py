@@ -25,11 +25,8 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from sim.blocks import WORKSPACE_X, WORKSPACE_Y
+from sim.blocks import WORKSPACE_HI, WORKSPACE_LO
 from sim.tasks import CONTACT_GAP, TABLE_GAP, Task, half_sizes, upright, world_half_extents
-
-WS_LO = np.array([WORKSPACE_X[0], WORKSPACE_Y[0]])
-WS_HI = np.array([WORKSPACE_X[1], WORKSPACE_Y[1]])
 
 SITE_MARGIN = 0.02
 """A planned structure's footprint stays this far inside the workspace."""
@@ -70,7 +67,7 @@ def _mask(mask, nworld: int) -> np.ndarray:
 
 
 def _uniform(rng: np.random.Generator, n: int) -> np.ndarray:
-    return rng.uniform(WS_LO, WS_HI, size=(n, 2))
+    return rng.uniform(WORKSPACE_LO, WORKSPACE_HI, size=(n, 2))
 
 
 def _covered(pos: np.ndarray, he: np.ndarray, held: np.ndarray) -> np.ndarray:
@@ -175,8 +172,8 @@ class OptimalExpert:
         self._ground = np.array([p.level == 0 for p in task.parts])
         flips = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]], dtype=np.float64)
         self._flips = flips
-        gx = np.arange(WS_LO[0], WS_HI[0] + 1e-9, GRID_STEP)
-        gy = np.arange(WS_LO[1], WS_HI[1] + 1e-9, GRID_STEP)
+        gx = np.arange(WORKSPACE_LO[0], WORKSPACE_HI[0] + 1e-9, GRID_STEP)
+        gy = np.arange(WORKSPACE_LO[1], WORKSPACE_HI[1] + 1e-9, GRID_STEP)
         self._grid = np.stack(np.meshgrid(gx, gy, indexing="ij"), -1).reshape(-1, 2)
         # Grid sites under each mirror image, kept where the footprint fits the workspace.
         sites = np.repeat(self._grid, len(flips), axis=0)
@@ -231,7 +228,7 @@ class OptimalExpert:
         for w in range(self.nworld):
             out[w] = self._act_one(w, pos[w], he[w], up[w], held[w], scored.get(w),
                                    tracked.get(w))
-        out = np.clip(out, WS_LO, WS_HI)
+        out = np.clip(out, WORKSPACE_LO, WORKSPACE_HI)
         self._prev_pos = pos.copy()
         self._prev_held = held.copy()
         self._prev_action = out.copy()
@@ -273,8 +270,8 @@ class OptimalExpert:
         """(C,) bool: every part's footprint is at least ``SITE_MARGIN`` inside the workspace."""
         lo = targets[..., :2] - self._part_half[None, :, :2]
         hi = targets[..., :2] + self._part_half[None, :, :2]
-        return np.all(lo >= WS_LO + SITE_MARGIN, axis=(1, 2)) & np.all(
-            hi <= WS_HI - SITE_MARGIN, axis=(1, 2))
+        return np.all(lo >= WORKSPACE_LO + SITE_MARGIN, axis=(1, 2)) & np.all(
+            hi <= WORKSPACE_HI - SITE_MARGIN, axis=(1, 2))
 
     def _anchor_sites(self, pos, he, up, held):
         """Sites (A, 2), flips (A, 2) and targets (A, P, 3) that put a bottom-level part onto an
@@ -417,8 +414,8 @@ class OptimalExpert:
 
     def _free_spot(self, w, obj_half, pos, he, held, plan, exclude=-1):
         """A spot for an object of half size ``obj_half`` away from objects and the site."""
-        lo = WS_LO + SITE_MARGIN + obj_half[:2]
-        hi = WS_HI - SITE_MARGIN - obj_half[:2]
+        lo = WORKSPACE_LO + SITE_MARGIN + obj_half[:2]
+        hi = WORKSPACE_HI - SITE_MARGIN - obj_half[:2]
         g = self._grid
         g = g[np.all((g >= lo) & (g <= hi), axis=1)]
         others = ~held
@@ -524,7 +521,7 @@ class CubesDataPolicy:
             self.last_mode[w] = mode
             self.last_target[w] = n
         out = out + self.rng.normal(0.0, self.noise_std, size=out.shape)
-        return np.clip(out, WS_LO, WS_HI)
+        return np.clip(out, WORKSPACE_LO, WORKSPACE_HI)
 
 
 class ShapesDataPolicy:
@@ -564,7 +561,7 @@ class ShapesDataPolicy:
                 out[w] = pos[w, n, :2]
             else:
                 out[w] = rand[w]
-        out = np.clip(out, WS_LO, WS_HI)
+        out = np.clip(out, WORKSPACE_LO, WORKSPACE_HI)
         self.expert.record_actions(out)
         return out
 

@@ -1,0 +1,181 @@
+"""Grid search with the oracle (and a small random ensemble): choices, sharding, chunking."""
+
+import json
+from dataclasses import asdict
+
+import pytest
+import torch
+
+from dataset.format import normalize_action
+from planning.heuristics import interchangeable
+from planning.models import EnsembleModel
+from planning.oracle import OracleModel, OracleObservation
+from planning.search import (
+    SearchConfig,
+    action_grid,
+    decide,
+    encode_goal,
+    merge_decisions,
+)
+from sim.blocks import BlockType
+from sim.config import ConfigError
+from training.checkpoint import group_checkpoint_path, save_checkpoint
+from training.ensemble import VectorizedEnsemble
+from training.model import default_config
+
+GRID = 11  # x: 0.35..0.65 every 3 cm, y: -0.15..0.15 every 3 cm
+IDENTITY = torch.tensor([1.0, 0.0, 0.0, 0.0])
+
+
+def _obs(worlds, held=None) -> OracleObservation:
+    pos = torch.tensor(worlds, dtype=torch.float64)
+    w, k = pos.shape[:2]
+    held = torch.zeros(w, k, dtype=torch.bool) if held is None else torch.tensor(held)
+    return OracleObservation(pos, IDENTITY.expand(w, k, 4), (BlockType.CUBE,) * k, held)
+
+
+# Three cubes on grid points; the goal puts cube 1 on cube 0 (cube 2 stays).
+START = [[0.41, 0.0, 0.015], [0.53, 0.06, 0.015], [0.59, -0.09, 0.015]]
+GOAL = [[0.41, 0.0, 0.015], [0.41, 0.0, 0.045], [0.59, -0.09, 0.015]]
+
+
+def _index(x: float, y: float) -> int:
+    points = action_grid(GRID, dtype=torch.float64)
+    return int(((points - torch.tensor([x, y], dtype=torch.float64)).abs().sum(1)).argmin())
+
+
+def test_action_grid_spans_the_workspace() -> None:
+    points = action_grid(GRID)
+    assert points.shape == (GRID * GRID, 2)
+    torch.testing.assert_close(points[0], torch.tensor([0.35, -0.15]))
+    torch.testing.assert_close(points[-1], torch.tensor([0.65, 0.15]))
+    torch.testing.assert_close(points[GRID + 2], torch.tensor([0.38, -0.09]))
+
+
+@pytest.mark.parametrize("name", ["interchangeable", "sequential"])
+def test_oracle_builds_a_two_stack_in_two_decisions(name: str) -> None:
+    model = OracleModel(members=2)
+    cfg = SearchConfig(grid=GRID, heuristic=name, keep_grid=True)
+    goal = encode_goal(model, _obs([GOAL]), order=torch.tensor([[0, 1, 2]]))
+    first = decide(model, _obs([START]), goal, torch.tensor([False]), cfg)
+    assert first.index.item() == _index(0.53, 0.06)  # pick cube 1
+    assert first.action[0, 2] == 0 and first.grid_values.shape == (1, GRID * GRID)
+    # Alg. 1: cube 1 held -> 1, the others on their goals; Alg. 2: same (flag still set).
+    torch.testing.assert_close(first.value, torch.tensor([1.0]))
+    assert first.disagreement.item() == 0.0
+    held = [[0.41, 0.0, 0.015], [0.53, 0.06, 0.25], [0.59, -0.09, 0.015]]
+    second = decide(model, _obs([held], held=[[False, True, False]]), goal,
+                    torch.tensor([True]), cfg)
+    assert second.index.item() == _index(0.41, 0.0) and second.action[0, 2] == 1
+    torch.testing.assert_close(second.value, torch.tensor([0.0]))
+
+
+def test_worlds_are_independent_and_chunking_does_not_change_choices() -> None:
+    model = OracleModel()
+    other = [[0.35, 0.15, 0.015], [0.62, -0.12, 0.015], [0.50, 0.0, 0.015]]
+    obs = _obs([START, other, START])
+    goal = encode_goal(model, _obs([GOAL, GOAL, GOAL]))
+    holding = torch.tensor([False, False, False])
+    big = decide(model, obs, goal, holding, SearchConfig(grid=GRID))
+    tiny = decide(model, obs, goal, holding, SearchConfig(grid=GRID, memory_budget=20_000))
+    alone = decide(model, _obs([START]), encode_goal(model, _obs([GOAL])), holding[:1],
+                   SearchConfig(grid=GRID))
+    assert (big.index == tiny.index).all() and (big.value == tiny.value).all()
+    assert big.index[0] == big.index[2] == alone.index[0]
+
+
+def test_sharded_search_chooses_exactly_the_unsharded_action() -> None:
+    model = OracleModel(members=3)
+    obs = _obs([START, START])
+    goal = encode_goal(model, _obs([GOAL, GOAL]))
+    holding = torch.tensor([False, False])
+    cfg = SearchConfig(grid=GRID, keep_grid=True)
+    full = decide(model, obs, goal, holding, cfg)
+    bounds = [0, 17, 60, 61, GRID * GRID]
+    shards = [decide(model, obs, goal, holding, cfg, candidates=(a, b))
+              for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    merged = merge_decisions(shards)
+    assert (merged.index == full.index).all() and (merged.value == full.value).all()
+    assert (merged.action == full.action).all()
+    assert (merged.member_values == full.member_values).all()
+    assert (merged.grid_values == full.grid_values).all()
+    # Ties: every candidate equal -> the lowest global index wins, as unsharded.
+    flat = _obs([GOAL])
+    tie = [decide(model, flat, encode_goal(model, flat), torch.tensor([True]),
+                  SearchConfig(grid=GRID), candidates=(a, b))
+           for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    assert merge_decisions(tie).index.item() == 0
+
+
+def test_bad_settings_raise_config_errors() -> None:
+    model = OracleModel(members=20)
+    obs = _obs([START])
+    goal = encode_goal(model, _obs([GOAL]))
+    with pytest.raises(ConfigError, match="memory budget 100 bytes cannot hold one candidate"):
+        decide(model, obs, goal, torch.tensor([False]), SearchConfig(grid=GRID, memory_budget=100))
+    with pytest.raises(ConfigError, match="unknown heuristic"):
+        decide(model, obs, goal, torch.tensor([False]), SearchConfig(heuristic="nope"))
+    with pytest.raises(ConfigError, match="candidate range"):
+        decide(model, obs, goal, torch.tensor([False]), SearchConfig(grid=GRID),
+               candidates=(5, 500))
+
+
+# ------------------------------------------------------------------ the trained-ensemble adapter
+
+SMALL = default_config(latent_dim=8, hidden_dim=32, head_hidden=16)
+
+
+def _fake_run(tmp_path, epoch=1, env="cubes", nobj=3):
+    """A run directory as training.train writes it, with a random 3-member ensemble."""
+    ens = VectorizedEnsemble(SMALL, seeds=[0, 1, 2])
+    config = {"model_config": asdict(SMALL), "groups": [[0, 1, 2]],
+              "train": {"epochs": 1, "heads_epochs": 1}, "dataset": {"env": env, "nobj": nobj}}
+    (tmp_path / "config.json").write_text(json.dumps(config))
+    save_checkpoint(group_checkpoint_path(tmp_path, 0), {
+        "identity": "{}", "epoch": epoch, "heads_epoch": epoch, "step": 0, "members": [0, 1, 2],
+        "seeds": [0, 1, 2], "model": ens.state_dict()})
+    return ens
+
+
+def test_ensemble_model_scores_like_the_ensemble(tmp_path) -> None:
+    ens = _fake_run(tmp_path)
+    model = EnsembleModel.from_run(tmp_path, "cubes", 3, delta=0.5, members=[2, 0])
+    assert model.members == 2
+    g = torch.Generator().manual_seed(0)
+    obs, goal_obs = torch.randn(2, 2, 3, 14, 18, 18, generator=g)
+    goal = encode_goal(model, goal_obs)
+    dec = decide(model, obs, goal, torch.tensor([False, True]),
+                 SearchConfig(grid=6, keep_grid=True, memory_budget=200_000))
+    # Reference: member 2 and 0 of the stored ensemble, one member and world at a time.
+    ens.eval()
+    points = action_grid(6)
+    for w, place in ((0, 0.0), (1, 1.0)):
+        acts = normalize_action(torch.cat([points, torch.full((36, 1), place)], 1))
+        per_member = []
+        for m in (2, 0):
+            one = ens.member(m).eval()
+            z = one.encode(obs[w : w + 1])
+            zp = one.transition(z.expand(36, -1, -1), acts)
+            zg = one.encode(goal_obs[w : w + 1])
+            per_member.append(interchangeable(zp, zg, torch.sigmoid(one.in_hand_logits(zp)),
+                                              0.5))
+        ref = torch.stack(per_member).mean(0)
+        torch.testing.assert_close(dec.grid_values[w], ref, rtol=1e-4, atol=1e-5)
+        assert dec.index[w] == ref.argmin()
+
+
+def test_ensemble_model_refuses_bad_runs(tmp_path) -> None:
+    (tmp_path / "a").mkdir()
+    _fake_run(tmp_path / "a")
+    with pytest.raises(ConfigError, match="exceeds the ensemble's 3 members"):
+        EnsembleModel.from_run(tmp_path / "a", "cubes", 3, delta=0.5, members=4)
+    with pytest.raises(ConfigError, match="trained on env 'cubes' with 3 objects"):
+        EnsembleModel.from_run(tmp_path / "a", "shapes", 8, delta=0.5)
+    with pytest.raises(ConfigError, match="distinct indices"):
+        EnsembleModel.from_run(tmp_path / "a", "cubes", 3, delta=0.5, members=[0, 0])
+    (tmp_path / "b").mkdir()
+    _fake_run(tmp_path / "b", epoch=0)
+    with pytest.raises(ConfigError, match="unfinished"):
+        EnsembleModel.from_run(tmp_path / "b", "cubes", 3, delta=0.5)
+    with pytest.raises(ConfigError, match="not a training run"):
+        EnsembleModel.from_run(tmp_path / "missing", "cubes", 3, delta=0.5)

@@ -2,8 +2,10 @@
 
 Each command group lives in its own module under :mod:`fwm.commands` and registers its
 subcommands with ``add_commands(subparsers)``; every leaf command sets ``func`` (a callable
-taking the parsed arguments and returning the exit code). Bad input raises :class:`UsageError`:
-one line on stderr, exit code 2.
+taking the parsed arguments and returning the exit code). Bad input raises :class:`UsageError`
+(command line), :class:`sim.config.ConfigError` (settings, checked by the library; training's
+``CheckpointError`` is one) or :class:`dataset.format.DatasetError`: one line on stderr, exit
+code 2.
 """
 
 from __future__ import annotations
@@ -78,10 +80,13 @@ def main(argv: list[str] | None = None) -> int:
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING
+    from dataset.format import DatasetError
+    from sim.config import ConfigError
+
     try:
         args = build_parser().parse_args(argv)
         return args.func(args)
-    except UsageError as err:
+    except (UsageError, ConfigError, DatasetError) as err:
         print(f"fwm: error: {err}", file=sys.stderr)
         return 2
 

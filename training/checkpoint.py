@@ -29,6 +29,7 @@ from typing import Any
 import torch
 
 from dataset.fileio import atomic_open
+from sim.config import ConfigError
 from training.ensemble import VectorizedEnsemble
 from training.model import ModelConfig
 
@@ -36,8 +37,9 @@ FORMAT = "fwm-ensemble-checkpoint"
 VERSION = 1
 
 
-class CheckpointError(Exception):
-    """A checkpoint that cannot be used: truncated, corrupt, foreign or from another config."""
+class CheckpointError(ConfigError):
+    """A checkpoint that cannot be used: truncated, corrupt, foreign or from another config
+    (a :class:`sim.config.ConfigError`: the CLI prints it as one line, exit 2)."""
 
 
 def group_checkpoint_path(run: str | Path, group: int) -> Path:

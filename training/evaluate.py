@@ -23,15 +23,17 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 from tqdm import tqdm
 
-from dataset.format import Dataset, DatasetError, Frames, RankingSet, normalize_action, open_dataset
+from cluster.driver import check_device
 from dataset.fileio import atomic_write_text
+from dataset.format import Dataset, DatasetError, Frames, RankingSet, normalize_action, open_dataset
+from sim.config import check_min, option, require
 from training.checkpoint import load_ensemble
 from training.ensemble import VectorizedEnsemble
 from training.metrics import (
@@ -52,15 +54,14 @@ DISTANCE = ("squared Euclidean distance over all objects and latent dimensions; 
 class EvaluateConfig:
     """One ``fwm evaluate`` run."""
 
-    run: str = ""
-    data: list[str] = field(default_factory=list)
-    device: str = "cpu"
-    out: str | None = None
-    """metrics file (default ``RUN/metrics.json``)."""
-    chunk: int = 256
-    """States (or episodes, or ranking examples) per forward pass."""
-    overwrite: bool = False
-    progress: bool = True
+    run: str = option("", help="run directory written by fwm train")
+    data: tuple[str, ...] = option((), help="transitions (RMSE) and ranking (Hits@1, MRR) "
+                                   "dataset directories")
+    device: str = option("cpu", help="cpu, cuda or cuda:N")
+    out: str | None = option(None, help="metrics file (default RUN/metrics.json)")
+    chunk: int = option(256, help="states (or episodes, or ranking examples) per forward pass")
+    overwrite: bool = option(False, help="replace an existing metrics file")
+    progress: bool = option(True, help="show a progress bar", cli=False)
 
 
 def default_config(**overrides: Any) -> EvaluateConfig:
@@ -233,13 +234,14 @@ def _by_eps_lists(pooled: list[dict[str, Any]]) -> dict[str, list[float]]:
 
 def evaluate_run(cfg: EvaluateConfig) -> dict[str, Any]:
     """Evaluate ``cfg.run`` on every dataset of ``cfg.data``; write and return the metrics."""
-    if not cfg.data:
-        raise ValueError("evaluation needs at least one dataset")
+    require(bool(cfg.data), "evaluation needs at least one dataset")
+    check_min("chunk", cfg.chunk, 1)
+    check_device(cfg.device)
     out = Path(cfg.out) if cfg.out else Path(cfg.run) / "metrics.json"
     datasets = [open_dataset(p, verify=True) for p in cfg.data]
     ens, run_cfg = load_ensemble(cfg.run, device=cfg.device)
-    if out.exists() and not cfg.overwrite:
-        raise FileExistsError(f"{str(out)!r} exists; pass --overwrite or choose another --out")
+    require(not out.exists() or cfg.overwrite,
+            f"{str(out)!r} exists; pass --overwrite or choose another --out")
     model_cfg = ens.config
     for ds in datasets:
         if not model_cfg.factored and ds.nobj != model_cfg.num_objects:

@@ -52,6 +52,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from sim.config import option
+
 # Channel layout of a 14-channel object image: per view [R, G, B, x→, y↓, x←, y↑].
 RGB_CHANNELS: tuple[int, ...] = (0, 1, 2, 7, 8, 9)
 COORD_CHANNELS: tuple[int, ...] = (3, 4, 5, 6, 10, 11, 12, 13)
@@ -61,8 +63,8 @@ COORD_CHANNELS: tuple[int, ...] = (3, 4, 5, 6, 10, 11, 12, 13)
 class ModelConfig:
     """Architecture, ablation switches and loss hyper-parameters of one FWM."""
 
-    latent_dim: int = 32
-    hidden_dim: int = 512  # MLP / GNN hidden size (paper: 512)
+    latent_dim: int = option(32, help="latent size per object")
+    hidden_dim: int = option(512, help="MLP / GNN hidden size (paper: 512)")
     num_layers: int = 3  # GNN layers in the residual stack ("1 GNN Layer" ablation: 1)
     action_dim: int = 3  # (x, y, is_place)
     in_channels: int = 14

@@ -18,12 +18,14 @@ drawn with OpenCV.
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
+from sim.config import option, require
 from training.metrics import mean_ci95
 
 SPLITS = (("train", "Training"), ("zero_shot", "Zero-Shot"))
@@ -41,8 +43,7 @@ def load_metrics(paths: list[str | Path]) -> list[dict[str, Any]]:
     for p in paths:
         p = Path(p)
         f = p / "metrics.json" if p.is_dir() else p
-        if not f.is_file():
-            raise FileNotFoundError(f"{str(p)!r} has no metrics.json; run fwm evaluate first")
+        require(f.is_file(), f"{str(p)!r} has no metrics.json; run fwm evaluate first")
         m = json.loads(f.read_text())
         if m["run"] not in seen:
             seen.add(m["run"])
@@ -225,10 +226,29 @@ def figure(agg: dict[str, dict[str, Any]]) -> np.ndarray:
     return np.concatenate(rows, axis=0)
 
 
-def report(runs: list[str | Path], out: str | Path) -> dict[str, dict[str, Any]]:
-    """Write ``table.md``, ``table.json`` and ``hits_at_1_vs_eps.png`` into ``out``."""
-    agg = aggregate(load_metrics(runs))
+@dataclass
+class ReportConfig:
+    """One ``fwm report``."""
+
+    runs: tuple[str, ...] = option((), help="evaluated run directories (or metrics.json files)")
+    out: str = option("runs/report", help="output directory (empty or new)")
+    overwrite: bool = option(False, help="allow a non-empty --out")
+
+
+def default_config(**overrides: Any) -> ReportConfig:
+    """A report into ``runs/report``."""
+    return ReportConfig(**overrides)
+
+
+def report(runs: list[str | Path], out: str | Path, overwrite: bool = False,
+           ) -> dict[str, dict[str, Any]]:
+    """Write ``table.md``, ``table.json`` and ``hits_at_1_vs_eps.png`` into ``out`` (a
+    non-empty ``out`` only with ``overwrite``)."""
     out = Path(out)
+    require(overwrite or not out.exists() or (out.is_dir() and not any(out.iterdir())),
+            f"output {str(out)!r} exists and is not empty; pass --overwrite or choose "
+            "another --out")
+    agg = aggregate(load_metrics(runs))
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(markdown(agg))
     (out / "table.json").write_text(json.dumps(agg, indent=2))

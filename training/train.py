@@ -2,9 +2,10 @@
 
 A run trains ``ensemble`` members, split into contiguous *groups* (one per worker at the start
 of the run). Each group is one :class:`training.ensemble.VectorizedEnsemble` trained by one
-Ray job (:func:`cluster.runtime.run_tasks`); on a GPU cluster the workers share GPUs in
-fractions when there are more workers than GPUs. The plain loop of one group
-(:func:`train_group`):
+job of :func:`cluster.driver.run_jobs` (in this process for one worker, else on Ray workers; on
+a GPU cluster the workers share GPUs in fractions when there are more workers than GPUs). The
+loop of one group (:func:`train_group`: :func:`setup_group`, then :func:`contrastive_epoch` and
+:func:`end_epoch` per epoch, then :func:`heads_epoch` and :func:`end_epoch`):
 
 1. **Contrastive training** for ``epochs`` epochs (paper: Adam, lr 5e-5, batch 256, 200
    epochs): member m has seed ``seed · 10000 + m``, which initialises its weights
@@ -30,7 +31,8 @@ Outputs in ``RUN/``: ``config.json`` (resolved run config, model config, member 
 groups, dataset identity), ``checkpoints/group_GGG.pt`` (:mod:`training.checkpoint`),
 ``tensorboard/member_MMM/`` (per member: ``losses/*``, ``eval/*``, ``charts/learning_rate``,
 ``charts/samples_per_s`` — transitions per second of that member — and ``data/object_crops``
-images), ``progress/group_GGG.json`` and ``summary.json``.
+images) and ``summary.json``. Progress goes to the driver's bar through
+:func:`cluster.driver.report_progress`, in member-epochs.
 
 ``resume`` continues from the last completed epoch of every group; data order, negatives and
 optimiser state are restored, so an interrupted and resumed CPU run equals an uninterrupted
@@ -56,10 +58,26 @@ import numpy as np
 import torch
 from torch.utils.tensorboard import SummaryWriter
 
-from cluster.driver import WorkerPlan, WorkerSpec, plan_workers, report_progress, run_jobs
+from cluster.driver import (
+    WorkerPlan,
+    WorkerSpec,
+    check_device,
+    plan_workers,
+    report_progress,
+    run_jobs,
+)
 from cluster.runtime import shutdown_ray
 from dataset.fileio import atomic_write_text
 from dataset.format import Dataset, DatasetError, Frames, TransitionBatch, open_dataset
+from sim.config import (
+    check_choice,
+    check_choices,
+    check_min,
+    describe_mismatch,
+    option,
+    require,
+    resume_mismatch,
+)
 from training.checkpoint import (
     canonical,
     group_checkpoint_path,
@@ -101,56 +119,82 @@ MEMBER_SEED_STRIDE = 10_000
 FAULT_ENV = "FWM_FAULT_EXIT"
 """``G:E``: group G's worker calls ``os._exit`` after its epoch-E checkpoint (once per run)."""
 
-RESUMABLE_KEYS = ("epochs", "heads_epochs", "workers", "device", "address", "out", "resume",
-                  "overwrite", "log_every", "max_retries", "progress")
-"""TrainConfig fields that may change when a run is resumed (all others must match)."""
+RESUME_FREE = ("epochs", "heads_epochs", "workers", "device", "address", "out", "resume",
+               "overwrite", "log_every", "max_retries", "progress")
+"""TrainConfig fields that may change when a run is resumed (they say how long and where it
+runs, not what it makes); all others must match (:func:`sim.config.resume_mismatch`)."""
 
 
 @dataclass
 class TrainConfig:
     """One ``fwm train`` run."""
 
-    data: str = ""
-    """Training dataset directory (kind "transitions", :mod:`dataset.format`)."""
-    out: str = "runs/train"
-    ensemble: int = 1
-    """Members trained."""
-    workers: int = 1
-    """Worker groups (Ray jobs, one vectorised ensemble each) of a new run."""
-    epochs: int = 200
-    batch_size: int = 256
-    lr: float = LEARNING_RATE
-    seed: int = 0
-    device: str = "cpu"
-    """``cpu`` or ``cuda`` (Ray gives each worker its GPU or GPU fraction)."""
-    address: str | None = None
-    """Ray cluster to join; None: ``RAY_ADDRESS`` or an embedded local Ray."""
-    ablation: str = "fwm"
-    model: dict[str, Any] = field(default_factory=dict)
-    """Extra :class:`training.model.ModelConfig` overrides, e.g. ``{"latent_dim": 16}``."""
-    heads_epochs: int = 5
-    heads_lr: float = 1e-3
-    val_fraction: float = 0.05
-    """Fraction of episodes held out for evaluation during training (at least one episode if
-    > 0 and the dataset has two or more)."""
-    eval_batch: int = 256
-    """Chunk size of the held-out evaluation (also the candidate set of its one-step ranking)."""
-    eval_max: int = 1024
-    """Held-out transitions evaluated after each epoch (the first ones of the split)."""
-    log_every: int = 50
-    """Optimiser steps between TensorBoard scalar summaries."""
-    dtype: str = "float32"
-    """``float32``, or ``float64`` (exact comparisons)."""
-    max_retries: int = 3
-    """Re-runs of a group whose worker died."""
-    resume: bool = False
-    overwrite: bool = False
-    progress: bool = True
+    data: str | None = option(None, help="transitions dataset directory (fwm collect); "
+                              "required for a new run")
+    out: str = option("runs/train", help="run directory (empty or new; with --resume the run "
+                      "to continue)")
+    ensemble: int = option(1, help="members to train")
+    workers: int = option(1, help="worker groups of a new run, each training its members "
+                          "vectorised; 1: in this process, more: Ray workers")
+    epochs: int = option(200, help="training epochs")
+    batch_size: int = option(256, help="transitions per member and step")
+    lr: float = option(LEARNING_RATE, help="Adam learning rate")
+    seed: int = option(0, help=f"run seed; member m gets seed*{MEMBER_SEED_STRIDE}+m")
+    device: str = option("cpu", help="cpu or cuda (each Ray worker gets its GPU or an equal "
+                         "GPU fraction); cuda:N with one worker")
+    address: str | None = option(None, help="Ray cluster to join; none: RAY_ADDRESS, else an "
+                                 "embedded Ray when --workers > 1")
+    ablation: str = option("fwm", help="model variant of the paper's Table 2",
+                           choices=tuple(ABLATIONS))
+    model: dict[str, Any] = option(help="extra training.model.ModelConfig overrides, e.g. "
+                                   "{'latent_dim': 16}", default_factory=dict, cli=False)
+    heads_epochs: int = option(5, help="epochs of the position decoder and in-hand classifier "
+                               "on the frozen model")
+    heads_lr: float = option(1e-3, help="Adam learning rate of the heads", cli=False)
+    val_fraction: float = option(0.05, help="fraction of episodes held out for evaluation "
+                                 "during training (at least one if > 0)")
+    eval_batch: int = option(256, help="chunk of the held-out evaluation (also the candidate "
+                             "set of its one-step ranking)", cli=False)
+    eval_max: int = option(1024, help="held-out transitions evaluated after each epoch",
+                           cli=False)
+    log_every: int = option(50, help="optimiser steps between TensorBoard scalars")
+    dtype: str = option("float32", help="float64 for exact comparisons",
+                        choices=("float32", "float64"))
+    max_retries: int = option(3, help="re-runs of a group whose Ray worker died", cli=False)
+    resume: bool = option(False, help="continue the run in --out (options left out are the "
+                          "run's)")
+    overwrite: bool = option(False, help="replace a run in --out")
+    progress: bool = option(True, help="show a progress bar", cli=False)
 
 
 def default_config(**overrides: Any) -> TrainConfig:
     """The paper's training setup (Adam 5e-5, batch 256, 200 epochs, 5 decoder epochs)."""
     return TrainConfig(**overrides)
+
+
+MODEL_OPTIONS = ("latent_dim", "hidden_dim")
+"""The :class:`training.model.ModelConfig` fields ``fwm train`` sets (into ``model``)."""
+
+
+def validate(cfg: TrainConfig) -> None:
+    """Raise :class:`sim.config.ConfigError` for settings that cannot work (before any work)."""
+    check_choices(cfg)
+    for name in ("ensemble", "workers", "epochs", "batch_size", "eval_batch", "eval_max",
+                 "log_every"):
+        check_min(name, getattr(cfg, name), 1)
+    check_min("heads_epochs", cfg.heads_epochs, 0)
+    check_min("max_retries", cfg.max_retries, 0)
+    require(cfg.lr > 0 and cfg.heads_lr > 0, f"lr must be > 0, got {cfg.lr}, {cfg.heads_lr}")
+    require(0 <= cfg.val_fraction < 1, f"val_fraction must be in [0, 1), got {cfg.val_fraction}")
+    require(not (cfg.resume and cfg.overwrite), "resume and overwrite exclude each other")
+    require(bool(cfg.data), "data is required: the transitions dataset to train on")
+    known = {f.name for f in dataclasses.fields(ModelConfig)}
+    unknown = sorted(set(cfg.model) - known)
+    require(not unknown, f"unknown model settings {unknown}")
+    for name in MODEL_OPTIONS:
+        if name in cfg.model:
+            check_min(name, cfg.model[name], 1)
+    check_device(cfg.device)
 
 
 def member_seed(seed: int, member: int) -> int:
@@ -167,9 +211,7 @@ def split_groups(members: int, workers: int) -> list[list[int]]:
 
 def resolve_model_config(cfg: TrainConfig, num_objects: int) -> ModelConfig:
     """The model of ``cfg``: the ablation's switches plus the ``cfg.model`` overrides."""
-    if cfg.ablation not in ABLATIONS:
-        raise ValueError(f"unknown ablation {cfg.ablation!r}; choose one of "
-                         f"{', '.join(ABLATIONS)}")
+    check_choice("ablation", cfg.ablation, ABLATIONS)
     over = {**ABLATIONS[cfg.ablation], **cfg.model}
     if not over.get("factored", True):
         over.setdefault("num_objects", num_objects)
@@ -326,6 +368,186 @@ def _maybe_inject_fault(run: Path, group: int, epoch: int) -> None:
         os._exit(86)
 
 
+@dataclass
+class GroupRun:
+    """The state of one group's training: its data, model, optimisers, counters and loggers."""
+
+    cfg: TrainConfig
+    group: int
+    members: list[int]
+    seeds: list[int]
+    identity: dict[str, Any]
+    """What its checkpoint must share with a run that resumes it."""
+    frames: Frames
+    train_t: torch.Tensor
+    """Training transitions (indices into ``frames.transition_index``)."""
+    val_t: torch.Tensor
+    eval_t: torch.Tensor
+    """The held-out transitions evaluated after every epoch (training ones if none)."""
+    ens: VectorizedEnsemble
+    opt: torch.optim.Optimizer
+    heads_opt: torch.optim.Optimizer
+    epoch: int = 0
+    heads_epoch: int = 0
+    step: int = 0
+    history: list[dict[str, Any]] = field(default_factory=list)
+    writers: list[SummaryWriter] = field(default_factory=list)
+    samples: int = 0
+    """Member-samples trained in this process (for the throughput)."""
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return next(self.ens.parameters()).dtype
+
+    @property
+    def n_batches(self) -> int:
+        return len(self.train_t) // self.cfg.batch_size
+
+    @property
+    def checkpoint(self) -> Path:
+        return group_checkpoint_path(self.cfg.out, self.group)
+
+    def log(self, prefix: str, rows: list[dict[str, float]]) -> None:
+        """One TensorBoard scalar per member and key of ``rows`` at the current step."""
+        for w, row in zip(self.writers, rows, strict=True):
+            for k, v in row.items():
+                w.add_scalar(f"{prefix}/{k}", v, self.step)
+
+    def save(self) -> None:
+        """Flush the summaries and write the checkpoint (atomically)."""
+        for w in self.writers:
+            w.flush()
+        save_checkpoint(self.checkpoint, {
+            "identity": json.dumps(self.identity, sort_keys=True), "members": self.members,
+            "seeds": self.seeds, "epoch": self.epoch, "heads_epoch": self.heads_epoch,
+            "step": self.step, "model": self.ens.state_dict(), "optimizer": self.opt.state_dict(),
+            "heads_optimizer": self.heads_opt.state_dict(), "history": self.history})
+
+
+def _head_parameters(ens: VectorizedEnsemble) -> list[torch.nn.Parameter]:
+    return [*ens.net.in_hand.parameters(), *ens.net.position_decoder.parameters()]
+
+
+def setup_group(cfg: TrainConfig, group: int, members: list[int], device: str | None = None,
+                ) -> GroupRun:
+    """Data, model and optimisers of one group, resumed from its checkpoint if there is one;
+    TensorBoard writers that drop what came after the checkpoint."""
+    dev = torch.device(device or cfg.device)
+    ds = open_dataset(cfg.data, verify=False)
+    frames = ds.load_frames(dev)
+    train_t, val_t = split_transitions(frames.episode[frames.transition_index],
+                                       cfg.val_fraction, cfg.seed)
+    require(len(train_t) >= cfg.batch_size, f"{len(train_t)} training transitions are fewer "
+            f"than one batch of {cfg.batch_size}; lower the batch size or collect more data")
+    model_cfg = resolve_model_config(cfg, ds.nobj)
+    seeds = [member_seed(cfg.seed, m) for m in members]
+    ens = VectorizedEnsemble(model_cfg, seeds).to(device=dev, dtype=getattr(torch, cfg.dtype))
+    heads = _head_parameters(ens)
+    head_ids = {id(p) for p in heads}
+    g = GroupRun(
+        cfg=cfg, group=group, members=members, seeds=seeds,
+        identity={**run_identity(cfg, model_cfg, ds.manifest), "members": members,
+                  "seeds": seeds},
+        frames=frames, train_t=train_t, val_t=val_t,
+        eval_t=(val_t if len(val_t) else train_t)[: cfg.eval_max], ens=ens.train(),
+        opt=make_optimizer([p for p in ens.parameters() if id(p) not in head_ids], lr=cfg.lr),
+        heads_opt=make_optimizer(heads, lr=cfg.heads_lr))
+    if g.checkpoint.exists():
+        _resume_group(g, dev)
+    g.writers = [SummaryWriter(str(Path(cfg.out) / "tensorboard" / f"member_{m:03d}"),
+                               purge_step=g.step + 1 if g.step else None) for m in members]
+    return g
+
+
+def _resume_group(g: GroupRun, dev: torch.device) -> None:
+    """Continue ``g`` from its checkpoint. Resumed with more epochs after the heads phase, the
+    heads are trained anew afterwards from their initial weights, as a run of this many
+    epochs does."""
+    state = load_checkpoint(g.checkpoint, g.identity, map_location=dev)
+    g.ens.load_state_dict(state["model"])
+    g.opt.load_state_dict(state["optimizer"])
+    g.heads_opt.load_state_dict(state["heads_optimizer"])
+    g.epoch, g.heads_epoch, g.step = state["epoch"], state["heads_epoch"], state["step"]
+    g.history = list(state["history"])
+    if g.epoch < g.cfg.epochs and g.heads_epoch > 0:
+        fresh = VectorizedEnsemble(g.ens.config, g.seeds).to(device=dev, dtype=g.dtype)
+        g.ens.net.in_hand.load_state_dict(fresh.net.in_hand.state_dict())
+        g.ens.net.position_decoder.load_state_dict(fresh.net.position_decoder.state_dict())
+        g.heads_opt = make_optimizer(_head_parameters(g.ens), lr=g.cfg.heads_lr)
+        g.heads_epoch = 0
+
+
+def contrastive_epoch(g: GroupRun) -> None:
+    """One epoch of contrastive (or FWM-AE) training of the whole model: every member its own
+    shuffle and negatives; loss and throughput summaries every ``log_every`` steps."""
+    cfg, bsz, members = g.cfg, g.cfg.batch_size, len(g.members)
+    g.ens.train()
+    idx = member_batch_indices(len(g.train_t), bsz, g.seeds, epoch=g.epoch)  # (M, nb, B)
+    negatives = [stream_generator(s, g.epoch, "negatives") for s in g.seeds]
+    sums: dict[str, torch.Tensor] = {}
+    n_sum, t_log = 0, time.perf_counter()
+    for b in range(g.n_batches):
+        batch = member_batch(g.frames, g.train_t[idx[:, b]], g.dtype)
+        perm = torch.stack([torch.randperm(bsz, generator=n) for n in negatives])
+        loss, terms = train_step(g.ens, g.opt, batch, perm.to(batch.obs.device))
+        g.step += 1
+        g.samples += bsz * members
+        for k, v in {"total": loss, **terms}.items():
+            sums[k] = sums.get(k, 0.0) + v
+        n_sum += 1
+        if b == 0:
+            for w, obs in zip(g.writers, batch.obs[:, 0], strict=True):
+                w.add_image("data/object_crops", crops_image(obs), g.step)
+        if n_sum == cfg.log_every or b == g.n_batches - 1:
+            rate = n_sum * bsz / (time.perf_counter() - t_log)
+            g.log("losses", [{k: float(v[i]) / n_sum for k, v in sums.items()}
+                             for i in range(members)])
+            g.log("charts", [{"learning_rate": g.opt.param_groups[0]["lr"],
+                              "samples_per_s": rate}] * members)
+            sums, n_sum, t_log = {}, 0, time.perf_counter()
+        report_progress(members / g.n_batches)
+
+
+def heads_epoch(g: GroupRun) -> None:
+    """One epoch of the in-hand classifier (BCE) and the position decoder (MSE, cm²) on the
+    latents of both frames of every transition, the model frozen in eval mode."""
+    cfg, bsz, members = g.cfg, g.cfg.batch_size, len(g.members)
+    g.ens.eval()
+    order = torch.stack([torch.randperm(len(g.train_t),
+                                        generator=stream_generator(s, g.heads_epoch, "heads"))
+                         for s in g.seeds])
+    for b in range(g.n_batches):
+        batch = member_batch(g.frames, g.train_t[order[:, b * bsz : (b + 1) * bsz]], g.dtype)
+        with torch.no_grad():
+            z = g.ens.encode(torch.cat([batch.obs, batch.next_obs], dim=1))
+        held = torch.cat([batch.in_hand, batch.next_in_hand], dim=1)
+        target = torch.cat([batch.positions, batch.next_positions], dim=1)
+        bce = in_hand_loss(g.ens.in_hand_logits(z), held)
+        mse_cm2 = position_loss(g.ens.decode_position(z), target) * 1e4
+        g.heads_opt.zero_grad(set_to_none=True)
+        (bce + mse_cm2).sum().backward()
+        g.heads_opt.step()
+        g.step += 1
+        if b % cfg.log_every == 0 or b == g.n_batches - 1:
+            g.log("losses", [{"in_hand_bce": float(bce[i].detach()),
+                              "position_mse_cm2": float(mse_cm2[i].detach())}
+                             for i in range(members)])
+        report_progress(members / g.n_batches)
+
+
+def end_epoch(g: GroupRun, heads: bool) -> None:
+    """After an epoch: held-out numbers into TensorBoard and the history, a checkpoint."""
+    rows = evaluate_transitions(g.ens, g.frames, g.eval_t, g.cfg, heads=heads)
+    if heads:
+        g.log("eval", [{k: r[k] for k in ("position_rmse_cm", "in_hand_accuracy")}
+                       for r in rows])
+        g.history.append({"heads_epoch": g.heads_epoch, "step": g.step, "eval": rows})
+    else:
+        g.log("eval", rows)
+        g.history.append({"epoch": g.epoch, "step": g.step, "eval": rows})
+    g.save()
+
+
 def train_group(cfg: TrainConfig, group: int, members: list[int],
                 device: str | None = None) -> dict[str, Any]:
     """Train (or resume) one group of members as one vectorised ensemble; see the module doc.
@@ -334,169 +556,55 @@ def train_group(cfg: TrainConfig, group: int, members: list[int],
     summary: members, seeds, epochs, steps, wall time, member-samples per second and the last
     held-out numbers of every member.
     """
-    dev = torch.device(device or cfg.device)
-    dtype = getattr(torch, cfg.dtype)
-    run = Path(cfg.out)
-    ds = open_dataset(cfg.data, verify=False)
-    frames = ds.load_frames(dev)
-    train_t, val_t = split_transitions(frames.episode[frames.transition_index],
-                                       cfg.val_fraction, cfg.seed)
-    eval_t = (val_t if len(val_t) else train_t)[: cfg.eval_max]
-    bsz = cfg.batch_size
-    n_batches = len(train_t) // bsz
-    if n_batches == 0:
-        raise ValueError(f"{len(train_t)} training transitions are fewer than one batch of "
-                         f"{bsz}; lower --batch-size or collect more data")
-    model_cfg = resolve_model_config(cfg, ds.nobj)
-    seeds = [member_seed(cfg.seed, m) for m in members]
-    ens = VectorizedEnsemble(model_cfg, seeds).to(device=dev, dtype=dtype).train()
-    heads = [*ens.net.in_hand.parameters(), *ens.net.position_decoder.parameters()]
-    head_ids = {id(p) for p in heads}
-    opt = make_optimizer([p for p in ens.parameters() if id(p) not in head_ids], lr=cfg.lr)
-    heads_opt = make_optimizer(heads, lr=cfg.heads_lr)
-    identity = {**run_identity(cfg, model_cfg, ds.manifest), "members": members, "seeds": seeds}
-    ckpt = group_checkpoint_path(run, group)
-    epoch = heads_epoch = step = 0
-    history: list[dict[str, Any]] = []
-    if ckpt.exists():
-        state = load_checkpoint(ckpt, identity, map_location=dev)
-        ens.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        heads_opt.load_state_dict(state["heads_optimizer"])
-        epoch, heads_epoch, step = state["epoch"], state["heads_epoch"], state["step"]
-        history = list(state["history"])
-    if epoch < cfg.epochs and heads_epoch > 0:
-        # resumed with more epochs after the heads phase: train the heads anew afterwards,
-        # from their initial weights, as a run of this many epochs does
-        fresh = VectorizedEnsemble(model_cfg, seeds).to(device=dev, dtype=dtype)
-        ens.net.in_hand.load_state_dict(fresh.net.in_hand.state_dict())
-        ens.net.position_decoder.load_state_dict(fresh.net.position_decoder.state_dict())
-        heads_opt = make_optimizer(heads, lr=cfg.heads_lr)
-        heads_epoch = 0
-    writers = [SummaryWriter(str(run / "tensorboard" / f"member_{m:03d}"),
-                             purge_step=step + 1 if step else None) for m in members]
-    report_progress(len(members) * (epoch + heads_epoch))  # done before this job
-
-    def save() -> None:
-        for w in writers:
-            w.flush()
-        save_checkpoint(ckpt, {
-            "identity": json.dumps(identity, sort_keys=True), "members": members,
-            "seeds": seeds, "epoch": epoch, "heads_epoch": heads_epoch, "step": step,
-            "model": ens.state_dict(), "optimizer": opt.state_dict(),
-            "heads_optimizer": heads_opt.state_dict(), "history": history})
-
-    def log(prefix: str, rows: list[dict[str, float]]) -> None:
-        for w, row in zip(writers, rows, strict=True):
-            for k, v in row.items():
-                w.add_scalar(f"{prefix}/{k}", v, step)
-
+    g = setup_group(cfg, group, members, device)
+    report_progress(len(members) * (g.epoch + g.heads_epoch))  # done before this job
     start = time.perf_counter()
-    samples = 0
     try:
-        # ---- 1. contrastive (or FWM-AE) training of the whole model
-        while epoch < cfg.epochs:
-            ens.train()
-            idx = member_batch_indices(len(train_t), bsz, seeds, epoch=epoch)  # (M, nb, B)
-            negatives = [stream_generator(s, epoch, "negatives") for s in seeds]
-            sums: dict[str, torch.Tensor] = {}
-            n_sum, t_log = 0, time.perf_counter()
-            for b in range(n_batches):
-                batch = member_batch(frames, train_t[idx[:, b]], dtype)
-                perm = torch.stack([torch.randperm(bsz, generator=g) for g in negatives])
-                loss, terms = train_step(ens, opt, batch, perm.to(dev))
-                step += 1
-                samples += bsz * len(members)
-                for k, v in {"total": loss, **terms}.items():
-                    sums[k] = sums.get(k, 0.0) + v
-                n_sum += 1
-                if b == 0:
-                    for w, obs in zip(writers, batch.obs[:, 0], strict=True):
-                        w.add_image("data/object_crops", crops_image(obs), step)
-                if n_sum == cfg.log_every or b == n_batches - 1:
-                    rate = n_sum * bsz / (time.perf_counter() - t_log)
-                    rows = [{k: float(v[i]) / n_sum for k, v in sums.items()}
-                            for i in range(len(members))]
-                    log("losses", rows)
-                    log("charts", [{"learning_rate": opt.param_groups[0]["lr"],
-                                    "samples_per_s": rate}] * len(members))
-                    sums, n_sum, t_log = {}, 0, time.perf_counter()
-                report_progress(len(members) / n_batches)
-            rows = evaluate_transitions(ens, frames, eval_t, cfg, heads=False)
-            log("eval", rows)
-            epoch += 1
-            history.append({"epoch": epoch, "step": step, "eval": rows})
-            save()
-            _maybe_inject_fault(run, group, epoch)
-        # ---- 2. in-hand classifier and position decoder on the frozen model
-        while heads_epoch < cfg.heads_epochs:
-            ens.eval()
-            order = torch.stack([torch.randperm(len(train_t),
-                                                generator=stream_generator(s, heads_epoch,
-                                                                           "heads"))
-                                 for s in seeds])
-            for b in range(n_batches):
-                batch = member_batch(frames, train_t[order[:, b * bsz : (b + 1) * bsz]], dtype)
-                with torch.no_grad():
-                    z = ens.encode(torch.cat([batch.obs, batch.next_obs], dim=1))
-                held = torch.cat([batch.in_hand, batch.next_in_hand], dim=1)
-                target = torch.cat([batch.positions, batch.next_positions], dim=1)
-                bce = in_hand_loss(ens.in_hand_logits(z), held)
-                mse_cm2 = position_loss(ens.decode_position(z), target) * 1e4
-                heads_opt.zero_grad(set_to_none=True)
-                (bce + mse_cm2).sum().backward()
-                heads_opt.step()
-                step += 1
-                if b % cfg.log_every == 0 or b == n_batches - 1:
-                    log("losses", [{"in_hand_bce": float(bce[i].detach()),
-                                    "position_mse_cm2": float(mse_cm2[i].detach())}
-                                   for i in range(len(members))])
-                report_progress(len(members) / n_batches)
-            heads_epoch += 1
-            rows = evaluate_transitions(ens, frames, eval_t, cfg, heads=True)
-            log("eval", [{k: r[k] for k in ("position_rmse_cm", "in_hand_accuracy")}
-                         for r in rows])
-            history.append({"heads_epoch": heads_epoch, "step": step, "eval": rows})
-            save()
+        while g.epoch < cfg.epochs:
+            contrastive_epoch(g)
+            g.epoch += 1
+            end_epoch(g, heads=False)
+            _maybe_inject_fault(Path(cfg.out), group, g.epoch)
+        while g.heads_epoch < cfg.heads_epochs:
+            heads_epoch(g)
+            g.heads_epoch += 1
+            end_epoch(g, heads=True)
     finally:
-        for w in writers:
+        for w in g.writers:
             w.close()
     wall = time.perf_counter() - start
-    return {"group": group, "members": members, "seeds": seeds, "epoch": epoch,
-            "heads_epoch": heads_epoch, "step": step, "wall_s": wall,
-            "member_samples_per_s": samples / wall if samples else None,
-            "held_out": "validation" if len(val_t) else "training",
-            "last_eval": history[-1]["eval"] if history else None}
+    return {"group": group, "members": members, "seeds": g.seeds, "epoch": g.epoch,
+            "heads_epoch": g.heads_epoch, "step": g.step, "wall_s": wall,
+            "member_samples_per_s": g.samples / wall if g.samples else None,
+            "held_out": "validation" if len(g.val_t) else "training",
+            "last_eval": g.history[-1]["eval"] if g.history else None}
 
 
 # ------------------------------------------------------------------------------ the driver
 
 
 def _group_job(payload: dict[str, Any], spec: WorkerSpec) -> dict[str, Any]:
-    """One Ray job: train the payload's group on the worker's device."""
+    """One job of :func:`cluster.driver.run_jobs`: train the payload's group on the worker's
+    device."""
     cfg = TrainConfig(**payload["config"])
     return train_group(cfg, payload["group"], payload["members"], device=spec.device)
 
 
 def resume_config(run: str | Path, **given: Any) -> TrainConfig:
     """The config to resume ``run`` with: its stored config, updated by the non-None ``given``
-    values, which may differ only in :data:`RESUMABLE_KEYS`. Raises ValueError otherwise."""
+    values, which may differ only in :data:`RESUME_FREE`. Raises ConfigError otherwise."""
     path = Path(run) / "config.json"
-    if not path.is_file():
-        raise ValueError(f"nothing to resume: {str(path)!r} does not exist")
-    stored = json.loads(path.read_text())["train"]
-    merged = dict(stored)
-    for k, v in given.items():
-        if v is None:
-            continue
-        if k == "model":
-            v = {**stored.get("model", {}), **v}
-        if k not in RESUMABLE_KEYS and canonical(v) != canonical(stored.get(k)):
-            raise ValueError(f"cannot resume {str(run)!r} with {k}={v!r}: the run has "
-                             f"{k}={stored.get(k)!r}")
-        merged[k] = v
-    merged.update(resume=True, out=str(run))
-    return TrainConfig(**merged)
+    require(path.is_file(), f"nothing to resume: {str(path)!r} does not exist")
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    stored = {k: v for k, v in json.loads(path.read_text())["train"].items() if k in names}
+    given = {k: v for k, v in given.items() if v is not None}
+    if "model" in given:
+        given["model"] = {**stored.get("model", {}), **given["model"]}
+    diff = resume_mismatch(stored, given, free=RESUME_FREE)
+    require(not diff, f"cannot resume {str(run)!r} with other settings: "
+            f"{describe_mismatch(diff)}")
+    return TrainConfig(**{**stored, **given, "resume": True, "overwrite": False,
+                          "out": str(run)})
 
 
 def _clear_outputs(run: Path) -> None:
@@ -508,76 +616,97 @@ def _clear_outputs(run: Path) -> None:
         (run / name).unlink(missing_ok=True)
 
 
-def train(cfg: TrainConfig) -> dict[str, Any]:
-    """Run (or resume) ``cfg``: write ``config.json``, train every group, write ``summary.json``.
-
-    Returns the summary (``interrupted`` is True after Ctrl-C; the checkpoints of the completed
-    epochs stay, ``resume`` continues). Raises ValueError / DatasetError / CheckpointError for
-    unusable input.
-    """
-    run = Path(cfg.out)
-    for name in ("ensemble", "workers", "epochs", "batch_size", "eval_batch", "log_every"):
-        if getattr(cfg, name) < 1:
-            raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
-    if cfg.heads_epochs < 0:
-        raise ValueError(f"heads_epochs must be >= 0, got {cfg.heads_epochs}")
-    if cfg.dtype not in ("float32", "float64"):
-        raise ValueError(f"dtype must be float32 or float64, got {cfg.dtype!r}")
+def _open_training_data(cfg: TrainConfig) -> tuple[Dataset, ModelConfig]:
+    """The verified dataset and the model of ``cfg``; refuses a dataset of too few
+    transitions for one batch."""
     ds = open_dataset(cfg.data, verify=True)
     if ds.kind != "transitions":
         raise DatasetError(f"{cfg.data}: training needs a transitions dataset, got {ds.kind}")
     model_cfg = resolve_model_config(cfg, ds.nobj)
     n_train = len(split_transitions(dataset_episode_of_transition(ds), cfg.val_fraction,
                                     cfg.seed)[0])
-    if n_train < cfg.batch_size:
-        raise ValueError(f"{n_train} training transitions are fewer than one batch of "
-                         f"{cfg.batch_size}; lower the batch size or collect more data")
+    require(n_train >= cfg.batch_size, f"{n_train} training transitions are fewer than one "
+            f"batch of {cfg.batch_size}; lower the batch size or collect more data")
+    return ds, model_cfg
+
+
+def _run_groups(cfg: TrainConfig, run: Path, ds: Dataset, model_cfg: ModelConfig,
+                ) -> list[list[int]]:
+    """The member groups of the run in ``run``: a resumed run's (its checkpoints checked here,
+    not inside a worker), else new ones (``run`` cleared for ``overwrite``; a non-empty
+    ``run`` is refused otherwise)."""
     if cfg.resume and (run / "config.json").is_file():
         groups = json.loads((run / "config.json").read_text())["groups"]
         identity = run_identity(cfg, model_cfg, ds.manifest)
-        for g, members in enumerate(groups):  # fail here, not inside a worker
+        for g, members in enumerate(groups):
             if group_checkpoint_path(run, g).exists():
                 seeds = [member_seed(cfg.seed, m) for m in members]
                 load_checkpoint(group_checkpoint_path(run, g),
                                 {**identity, "members": members, "seeds": seeds})
-    else:
-        if cfg.overwrite:
-            _clear_outputs(run)
-        groups = split_groups(cfg.ensemble, cfg.workers)
+        return groups
+    if cfg.overwrite:
+        _clear_outputs(run)
+    require(not run.exists() or (run.is_dir() and not any(run.iterdir())),
+            f"output {str(run)!r} exists and is not empty; pass --overwrite or choose "
+            "another --out")
+    return split_groups(cfg.ensemble, cfg.workers)
+
+
+def _write_run_config(cfg: TrainConfig, run: Path, ds: Dataset, model_cfg: ModelConfig,
+                      groups: list[list[int]]) -> None:
+    """``RUN/config.json``: the resolved config, model, seeds, groups and dataset identity."""
     run.mkdir(parents=True, exist_ok=True)
-    seeds = [member_seed(cfg.seed, m) for m in range(cfg.ensemble)]
     resolved = {
         "train": asdict(cfg), "model_config": asdict(model_cfg),
         "latent_dim": model_cfg.latent_dim, "label": ABLATION_LABELS[cfg.ablation],
-        "member_seeds": seeds, "groups": groups,
+        "member_seeds": [member_seed(cfg.seed, m) for m in range(cfg.ensemble)],
+        "groups": groups,
         "dataset": {"path": str(Path(cfg.data).resolve()), "env": ds.env, "split": ds.split,
                     "tasks": ds.tasks, "nobj": ds.nobj, "counts": ds.manifest["counts"],
                     "shards": [s["sha256"] for s in ds.manifest["shards"]]},
     }
     atomic_write_text(run / "config.json", json.dumps(canonical(resolved), indent=2))
+
+
+def _train_groups(cfg: TrainConfig, groups: list[list[int]]) -> tuple[list[dict], bool]:
+    """Every group as one job of :func:`cluster.driver.run_jobs` (inline for one worker);
+    returns the groups' summaries and whether Ctrl-C stopped the run."""
     payloads = [{"config": asdict(cfg), "group": g, "members": grp}
                 for g, grp in enumerate(groups)]
-    start = time.perf_counter()
-    interrupted = False
-    results: list[dict[str, Any]] = []
+    per_member = cfg.epochs + cfg.heads_epochs
     plan: WorkerPlan | None = None
     try:
         plan = plan_workers(cfg.workers, device=cfg.device, jobs=len(payloads),
                             address=cfg.address)
-        results = run_jobs(_group_job, payloads, plan, max_retries=cfg.max_retries,
-                           progress=lambda r: len(r["members"]) * (cfg.epochs + cfg.heads_epochs),
-                           total=cfg.ensemble * (cfg.epochs + cfg.heads_epochs),
-                           progress_unit="member-epoch", desc="train", show_progress=cfg.progress)
+        return run_jobs(_group_job, payloads, plan, max_retries=cfg.max_retries,
+                        progress=lambda r: len(r["members"]) * per_member,
+                        total=cfg.ensemble * per_member, progress_unit="member-epoch",
+                        desc="train", show_progress=cfg.progress), False
     except KeyboardInterrupt:
-        interrupted = True
+        return [], True
     finally:
         if plan is not None and plan.embedded:
             shutdown_ray()
-    wall = time.perf_counter() - start
+
+
+def train(cfg: TrainConfig) -> dict[str, Any]:
+    """Run (or resume) ``cfg``: write ``config.json``, train every group, write ``summary.json``.
+
+    Returns the summary (``interrupted`` is True after Ctrl-C; the checkpoints of the completed
+    epochs stay, ``resume`` continues). Raises ConfigError (CheckpointError is one) or
+    DatasetError for unusable input, before any work.
+    """
+    validate(cfg)
+    run = Path(cfg.out)
+    ds, model_cfg = _open_training_data(cfg)
+    groups = _run_groups(cfg, run, ds, model_cfg)
+    _write_run_config(cfg, run, ds, model_cfg, groups)
+    start = time.perf_counter()
+    results, interrupted = _train_groups(cfg, groups)
     summary = {
         "out": str(run), "label": ABLATION_LABELS[cfg.ablation], "ensemble": cfg.ensemble,
-        "latent_dim": model_cfg.latent_dim, "groups": groups, "wall_s": wall,
-        "interrupted": interrupted,
+        "latent_dim": model_cfg.latent_dim, "groups": groups,
+        "wall_s": time.perf_counter() - start, "interrupted": interrupted,
         "member_samples_per_s": sum(r["member_samples_per_s"] or 0.0 for r in results) or None,
         "per_group": results,
     }

@@ -127,12 +127,13 @@ def test_ctrl_c_keeps_the_last_epoch_and_resume_finishes(data, tmp_path):
 @pytest.mark.parametrize(
     ("args", "needle"),
     [
-        (("--ablation", "bogus"), "unknown ablation"),
+        (("--ablation", "bogus"), "--ablation: invalid choice"),
         (("--batch-size", "100000"), "fewer than one batch"),
-        (("--ensemble", "0"), "--ensemble"),
+        (("--ensemble", "0"), "ensemble must be >= 1"),
         (("--device", "cuda:3"), "cuda"),
-        (("--val-fraction", "1.5"), "--val-fraction"),
+        (("--val-fraction", "1.5"), "val_fraction"),
         (("--dtype", "float16"), "--dtype"),
+        (("--resume", "--overwrite"), "exclude each other"),
     ],
 )
 def test_bad_training_input_gives_one_line_and_exit_code_2(data, tmp_path, args, needle):
@@ -143,8 +144,18 @@ def test_bad_training_input_gives_one_line_and_exit_code_2(data, tmp_path, args,
     assert not (out / "checkpoints").exists()
 
 
+def test_help_shows_each_default_from_the_config():
+    proc = _fwm("train", "--help")
+    assert proc.returncode == 0
+    text = " ".join(proc.stdout.split())
+    for needle in ("training epochs (default 200)", "Adam learning rate (default 5e-05)",
+                   "latent size per object (default 32)", "(default 0.05)"):
+        assert needle in text, needle
+    assert "--inline" not in text
+
+
 def test_missing_data_and_nothing_to_resume(tmp_path):
-    for args, needle in [(("train", "--out", str(tmp_path / "a")), "--data is required"),
+    for args, needle in [(("train", "--out", str(tmp_path / "a")), "data is required"),
                          (("train", "--out", str(tmp_path / "b"), "--resume"),
                           "nothing to resume")]:
         proc = _fwm(*args)

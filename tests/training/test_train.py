@@ -12,6 +12,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import training.train as train_module
 from dataset.format import open_dataset
+from sim.config import ConfigError
 from training.checkpoint import (
     CheckpointError,
     group_checkpoint_path,
@@ -215,16 +216,35 @@ def test_another_configuration_is_refused(trained_run):
     cfg, _ = trained_run
     with pytest.raises(CheckpointError, match="lr: checkpoint 5e-05 vs now 0.001"):
         train_group(TrainConfig(**{**cfg.__dict__, "lr": 1e-3}), 0, [0, 1])
-    with pytest.raises(ValueError, match="cannot resume .* lr=0.001"):
+    with pytest.raises(ConfigError, match="cannot resume .*lr: 5e-05 there, 0.001 now"):
         resume_config(cfg.out, lr=1e-3)
     resumed = resume_config(cfg.out, epochs=cfg.epochs + 1, workers=3)  # these may change
     assert resumed.epochs == cfg.epochs + 1 and resumed.lr == cfg.lr and resumed.resume
 
 
-def test_batch_larger_than_the_data_is_refused(train_data, tmp_path):
-    with pytest.raises(ValueError, match="fewer than one batch of 4096"):
-        train(_cfg(train_data, tmp_path / "big", batch_size=4096))
+@pytest.mark.parametrize(("kw", "needle"), [
+    (dict(batch_size=4096), "fewer than one batch of 4096"),
+    (dict(ensemble=0), "ensemble must be >= 1"),
+    (dict(val_fraction=1.0), "val_fraction must be in"),
+    (dict(dtype="float16"), "unknown dtype 'float16'"),
+    (dict(ablation="bogus"), "unknown ablation 'bogus'"),
+    (dict(resume=True, overwrite=True), "exclude each other"),
+    (dict(data=None), "data is required"),
+    (dict(model={"latent_dim": 0}), "latent_dim must be >= 1"),
+    (dict(device="tpu"), "unknown device 'tpu'"),
+])
+def test_unusable_settings_are_refused_before_any_work(train_data, tmp_path, kw, needle):
+    with pytest.raises(ConfigError, match=needle):
+        train(_cfg(train_data, tmp_path / "big", **kw))
     assert not (tmp_path / "big").exists()
+
+
+def test_a_non_empty_out_is_kept_without_overwrite(train_data, tmp_path):
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "keep.txt").write_text("mine")
+    with pytest.raises(ConfigError, match="not empty"):
+        train(_cfg(train_data, tmp_path / "old"))
+    assert [p.name for p in (tmp_path / "old").iterdir()] == ["keep.txt"]
 
 
 def test_held_out_episodes_and_groups(train_data):

@@ -9,9 +9,10 @@ ties). The goal is encoded once per episode (:func:`encode_goal`).
 
 Work goes in chunks of (world, candidate) pairs, all members at once, sized so that one chunk's
 working memory stays under ``SearchConfig.memory_budget`` bytes; every chunk has the same shape
-(the last is padded), which keeps compiled or cached kernels valid. A candidate range lets a
-caller shard one decision's grid over workers; :func:`merge_decisions` is the argmin reduction
-and gives exactly the unsharded choice.
+(the last is padded), which keeps compiled or cached kernels valid; every member's value of
+every candidate (``M × W × n`` floats) is kept for the chosen actions' disagreement. A
+candidate range lets a caller shard one decision's grid over workers; :func:`merge_decisions`
+is the argmin reduction and gives exactly the unsharded choice.
 """
 
 from __future__ import annotations
@@ -148,20 +149,19 @@ def decide(model: PlanningModel, obs: Any, goal: Goal, holding: torch.Tensor,
     holding = torch.as_tensor(holding, dtype=torch.bool, device=model.device)
     total = w * n
     chunk = min(total, pairs_per_chunk(model, k, goal.z.shape[-2], d, config.memory_budget))
-    mean = torch.empty(total, device=model.device)
+    values = torch.empty(m, total, device=model.device)
     for s in range(0, total, chunk):
         flat = torch.arange(s, s + chunk, device=model.device).clamp_(max=total - 1)
         world, cand = flat // n, flat % n + start
         h = _score(model, z, goal, config.heuristic,
                    _candidate_actions(points, holding, world, cand), world)
-        mean[s : s + chunk] = h.mean(0)[: min(chunk, total - s)]
-    mean = mean.view(w, n)
+        values[:, s : s + chunk] = h[:, : min(chunk, total - s)]
+    values = values.view(m, w, n)
+    mean = values.mean(0)
     value, best = mean.min(dim=1)  # first minimum: lowest index on ties
-    index = best + start
     worlds = torch.arange(w, device=model.device)
-    actions = _candidate_actions(points, holding, worlds, index)
-    member_values = _score(model, z, goal, config.heuristic, actions, worlds)
-    return Decision(action=actions, index=index, value=value, member_values=member_values,
+    return Decision(action=_candidate_actions(points, holding, worlds, best + start),
+                    index=best + start, value=value, member_values=values[:, worlds, best],
                     grid_values=mean if config.keep_grid else None)
 
 

@@ -1,0 +1,212 @@
+"""Planning throughput: one decision over a G x G action grid with M members and K objects.
+
+For every K of ``--objects`` and M of ``--members`` (a random-initialised default
+:class:`training.ensemble.VectorizedEnsemble`, no checkpoint needed; one world) this times,
+median of ``--repeats`` after one warm-up:
+
+- **predict_next**: today's ``VectorizedEnsemble.predict_next`` for all G² candidates (model
+  only, its own chunking; the issue's starting point);
+- **decide <precision>**: a full :func:`planning.search.decide` (encode, all candidates for all
+  members in chunks, Algorithm 1 with exact matching, argmin), per precision of
+  ``--precisions`` (:data:`planning.models.PRECISIONS`), plus ``--compile`` variants; each
+  reports how often its argmin agrees with fp32 over ``--agree-worlds`` random worlds;
+- **loop**: the straightforward baseline in the same run: M one-member models, one decide each,
+  the mean of their grids and its argmin.
+
+Also exact matching (:func:`planning.matching.min_cost_assignment`) per problem for 6 x 6 and
+8 x 8 against scipy's ``linear_sum_assignment`` (CPU, one problem at a time), and on CUDA the
+memory high-water mark of a decision per 1k (candidate x member) pairs of one chunk.
+δ is set huge so every matched pair adds its distance: continuous values, no artificial ties.
+
+    python benchmarks/plan_throughput.py --device cpu --members 1 2 --grid 20 --out r.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.optimize import linear_sum_assignment
+
+from dataset.format import normalize_action
+from planning.matching import min_cost_assignment
+from planning.models import PRECISIONS, EnsembleModel
+from planning.search import SearchConfig, action_grid, decide, encode_goal, pairs_per_chunk
+from training.ensemble import VectorizedEnsemble
+from training.model import default_config
+
+DELTA = 1e9
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def timed(fn: Callable[[], object], device: torch.device, repeats: int) -> tuple[float, object]:
+    """Median wall time [ms] of ``fn`` over ``repeats`` calls after one warm-up, and a result."""
+    out = fn()
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        t0 = time.perf_counter()
+        out = fn()
+        _sync(device)
+        times.append(1e3 * (time.perf_counter() - t0))
+    return statistics.median(times), out
+
+
+def _inputs(k: int, worlds: int, device: torch.device, seed: int):
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.rand(worlds, k, 14, 18, 18, generator=g).to(device)
+    goal = torch.rand(worlds, k, 14, 18, 18, generator=g).to(device)
+    return obs, goal
+
+
+def _decide_fn(model: EnsembleModel, obs, goal_obs, cfg: SearchConfig):
+    goal = encode_goal(model, goal_obs)
+    holding = torch.zeros(obs.shape[0], dtype=torch.bool, device=obs.device)
+    return lambda: decide(model, obs, goal, holding, cfg)
+
+
+def _loop_fn(singles: list[EnsembleModel], obs, goal_obs, cfg: SearchConfig):
+    """Per-member decisions; the ensemble value is the mean of their grids."""
+    keep = SearchConfig(grid=cfg.grid, heuristic=cfg.heuristic,
+                        memory_budget=cfg.memory_budget, keep_grid=True)
+    fns = [_decide_fn(m, obs, goal_obs, keep) for m in singles]
+    return lambda: torch.stack([f().grid_values for f in fns]).mean(0).argmin(-1)
+
+
+def _peak_per_1k(device: torch.device, fn: Callable[[], object], pairs: int) -> float | None:
+    """Peak allocated bytes of ``fn`` above the resident baseline, per 1k pairs x members."""
+    if device.type != "cuda":
+        return None
+    _sync(device)
+    base = torch.cuda.memory_allocated(device)
+    torch.cuda.reset_peak_memory_stats(device)
+    fn()
+    _sync(device)
+    return (torch.cuda.max_memory_allocated(device) - base) / (pairs / 1000)
+
+
+def bench_decisions(args, device: torch.device, k: int, m: int) -> dict:
+    ens = VectorizedEnsemble(default_config(), seeds=list(range(m))).to(device).eval()
+    cfg = SearchConfig(grid=args.grid, memory_budget=args.memory_budget)
+    obs, goal_obs = _inputs(k, 1, device, seed=k)
+    agree_obs, agree_goal = _inputs(k, args.agree_worlds, device, seed=100 + k)
+    n = args.grid**2
+    row = {"objects": k, "members": m, "candidates": n}
+    z = ens.encode(obs[None].expand(m, *obs.shape))[:, 0]
+    acts = normalize_action(torch.cat([action_grid(args.grid, device),
+                                       torch.zeros(n, 1, device=device)], 1))
+    row["predict_next_ms"], _ = timed(lambda: ens.predict_next(z, acts), device, args.repeats)
+    variants = [(p, False) for p in args.precisions] + [(p, True) for p in args.compile]
+    ref_choice = None
+    for precision, comp in variants:
+        name = precision + ("+compile" if comp else "")
+        model = EnsembleModel(ens, DELTA, precision=precision, compile=comp)
+        row[f"decide_{name}_ms"], _ = timed(_decide_fn(model, obs, goal_obs, cfg), device,
+                                            args.repeats)
+        choice = _decide_fn(model, agree_obs, agree_goal, cfg)().index
+        ref_choice = choice if ref_choice is None else ref_choice
+        row[f"agree_{name}"] = float((choice == ref_choice).float().mean())
+        if precision == "fp32" and not comp:
+            chunk = min(n, pairs_per_chunk(model, k, k, ens.config.latent_dim, cfg.memory_budget))
+            row["chunk_pairs"] = chunk
+            row["peak_bytes_per_1k"] = _peak_per_1k(
+                device, _decide_fn(model, obs, goal_obs, cfg), chunk * m)
+    singles = [EnsembleModel(ens, DELTA, members=[i]) for i in range(m)]
+    row["loop_ms"], _ = timed(_loop_fn(singles, obs, goal_obs, cfg), device, args.repeats)
+    return row
+
+
+def bench_matching(args, device: torch.device, k: int) -> dict:
+    g = torch.Generator().manual_seed(k)
+    cost = torch.rand(args.matching_problems, k, k, generator=g).to(device)
+    ms, _ = timed(lambda: min_cost_assignment(cost), device, args.repeats)
+    small = cost[: args.scipy_problems].double().cpu().numpy()
+    t0 = time.perf_counter()
+    for p in small:
+        linear_sum_assignment(p)
+    scipy_us = 1e6 * (time.perf_counter() - t0) / len(small)
+    return {"size": k, "problems": args.matching_problems, "torch_ms": ms,
+            "torch_us_per_problem": 1e3 * ms / args.matching_problems,
+            "scipy_us_per_problem": scipy_us}
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument("--members", type=int, nargs="+", default=[1, 5, 20])
+    p.add_argument("--objects", type=int, nargs="+", default=[6, 8])
+    p.add_argument("--grid", type=int, default=100)
+    p.add_argument("--precisions", nargs="+", default=list(PRECISIONS), choices=PRECISIONS)
+    p.add_argument("--compile", nargs="*", default=[], choices=PRECISIONS,
+                   help="precisions to time again with torch.compile")
+    p.add_argument("--memory-budget", type=int, default=None,
+                   help="bytes per chunk (default 16 GiB on cuda, 1 GiB on cpu)")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--agree-worlds", type=int, default=8)
+    p.add_argument("--matching-problems", type=int, default=200_000)
+    p.add_argument("--scipy-problems", type=int, default=2000)
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
+    args = p.parse_args(argv)
+    if args.memory_budget is None:
+        args.memory_budget = 2**34 if args.device == "cuda" else 2**30
+    if "fp32" not in args.precisions:
+        args.precisions = ["fp32", *args.precisions]  # the reference for argmin agreement
+    return args
+
+
+def print_table(rows: list[dict], matching: list[dict]) -> None:
+    keys = [k for k in rows[0] if k.endswith("_ms")]
+    print(f"{'K':>2} {'M':>3} " + " ".join(f"{k[:-3]:>22}" for k in keys))
+    for r in rows:
+        print(f"{r['objects']:>2} {r['members']:>3} " + " ".join(f"{r[k]:>22.1f}" for k in keys))
+    agree = [k for k in rows[0] if k.startswith("agree_")]
+    print("argmin agreement with fp32: " + ", ".join(
+        f"{k[6:]} {np.mean([r[k] for r in rows]):.2f}" for k in agree))
+    for r in rows:
+        if r.get("peak_bytes_per_1k") is not None:
+            print(f"K={r['objects']} M={r['members']}: peak {r['peak_bytes_per_1k'] / 2**20:.1f} "
+                  f"MiB per 1k candidate x member (chunk {r['chunk_pairs']} candidates)")
+    for mt in matching:
+        print(f"matching {mt['size']}x{mt['size']}: {mt['problems']} problems "
+              f"{mt['torch_ms']:.1f} ms ({mt['torch_us_per_problem']:.3f} us/problem), "
+              f"scipy {mt['scipy_us_per_problem']:.1f} us/problem")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        print("plan_throughput: error: --device cuda but CUDA is not available", file=sys.stderr)
+        return 2
+    torch.manual_seed(0)
+    torch._dynamo.config.cache_size_limit = 64  # one graph per (K, M, chunk shape) compiled
+    rows = [bench_decisions(args, device, k, m) for k in args.objects for m in args.members]
+    matching = [bench_matching(args, device, k) for k in (6, 8)]
+    print_table(rows, matching)
+    if args.out:
+        info = {"device": torch.cuda.get_device_name(device) if device.type == "cuda"
+                else platform.processor() or platform.machine(),
+                "torch": torch.__version__, "threads": torch.get_num_threads(),
+                "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}}
+        args.out.write_text(json.dumps({"info": info, "decisions": rows, "matching": matching},
+                                       indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -105,7 +105,7 @@ def pairs_per_chunk(model: PlanningModel, num_objects: int, goal_objects: int, l
     per_pair = model.bytes_per_prediction(num_objects) + 4 * (
         2 * num_objects * latent_dim  # gathered z and ẑ
         + 2 * num_objects * goal_objects * latent_dim  # heuristic's pairwise differences
-        + 3 * (1 << goal_objects)  # matching dp table, choices, candidates
+        + 6 * (1 << goal_objects)  # matching dp table, choices, candidate sums
     )
     need = per_pair * model.members
     if need > budget:

@@ -2,6 +2,7 @@
 checkpoint identity, TensorBoard summaries, the frozen-model heads."""
 
 import copy
+import dataclasses
 import json
 import time
 
@@ -234,8 +235,9 @@ def test_another_configuration_is_refused(trained_run):
     (dict(device="tpu"), "unknown device 'tpu'"),
 ])
 def test_unusable_settings_are_refused_before_any_work(train_data, tmp_path, kw, needle):
+    cfg = dataclasses.replace(_cfg(train_data, tmp_path / "big"), **kw)
     with pytest.raises(ConfigError, match=needle):
-        train(_cfg(train_data, tmp_path / "big", **kw))
+        train(cfg)
     assert not (tmp_path / "big").exists()
 
 

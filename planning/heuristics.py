@@ -29,6 +29,14 @@ IN_HAND_THRESHOLD = 0.5
 HEURISTICS = ("interchangeable", "sequential", "l2")
 """Names accepted by :func:`heuristic`."""
 
+MATCH_COSTS = ("sq_l2", "l2", "step")
+"""What the matching of Algorithms 1 and 3 minimises per pair: squared L2 (d itself), L2
+(√d), or Algorithm 1's own per-pair term (d if d < δ, else 1 in hand, else 2). The paper does
+not say; squared L2 lets one far object pull objects already on their goals away (the oracle
+then never builds stack4: tests/planning/test_search.py), L2 and ``step`` do not, so the
+planner's default (:class:`planning.search.SearchConfig`) is L2. The functions here default to
+squared L2, the cost the heuristic's d is measured in."""
+
 
 def pairwise_sq_dist(z_pred: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
     """``(..., K, D)``, ``(..., G, D)`` → squared L2 distances ``(..., K, G)`` (exact, no
@@ -43,17 +51,28 @@ def _step_costs(d: torch.Tensor, in_hand: torch.Tensor, delta: float) -> torch.T
     return torch.where(d < delta, d, far)
 
 
-def _matched(z_pred: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _matched(z_pred: torch.Tensor, goal: torch.Tensor, match_cost: str = "sq_l2",
+             in_hand: torch.Tensor | None = None, delta: float = 0.0,
+             ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per predicted object: d to its matched goal object (0 if unmatched) and matched mask."""
-    cost = pairwise_sq_dist(z_pred, goal)
+    d = pairwise_sq_dist(z_pred, goal)
+    if match_cost == "sq_l2":
+        cost = d
+    elif match_cost == "l2":
+        cost = d.sqrt()
+    elif match_cost == "step" and in_hand is not None:
+        cost = _step_costs(d, in_hand.unsqueeze(-1).expand_as(d), delta)
+    else:
+        raise ValueError(f"unknown match cost {match_cost!r}; choose one of "
+                         f"{', '.join(MATCH_COSTS)}")
     _, assign = min_cost_assignment(cost)
-    return matched_costs(cost, assign)
+    return matched_costs(d, assign)
 
 
 def interchangeable(z_pred: torch.Tensor, goal: torch.Tensor, in_hand: torch.Tensor,
-                    delta: float) -> torch.Tensor:
+                    delta: float, match_cost: str = "sq_l2") -> torch.Tensor:
     """Algorithm 1 (pick-and-place heuristic for interchangeable objects)."""
-    d, matched = _matched(z_pred, goal)
+    d, matched = _matched(z_pred, goal, match_cost, in_hand, delta)
     terms = _step_costs(d, in_hand, delta)
     return torch.where(matched, terms, torch.zeros_like(terms)).sum(-1)
 
@@ -83,21 +102,24 @@ def sequential(z_pred: torch.Tensor, goal: torch.Tensor, in_hand: torch.Tensor, 
     return h
 
 
-def l2(z_pred: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+def l2(z_pred: torch.Tensor, goal: torch.Tensor, match_cost: str = "sq_l2") -> torch.Tensor:
     """Algorithm 3 (FWM-L² baseline): sum of matched squared distances."""
-    d, _ = _matched(z_pred, goal)
+    if match_cost == "step":
+        raise ValueError("the L2 heuristic matches on sq_l2 or l2 (it has no step terms)")
+    d, _ = _matched(z_pred, goal, match_cost)
     return d.sum(-1)
 
 
 def heuristic(name: str, z_pred: torch.Tensor, goal: torch.Tensor, in_hand: torch.Tensor,
-              delta: float, order: torch.Tensor | None = None) -> torch.Tensor:
+              delta: float, order: torch.Tensor | None = None,
+              match_cost: str = "sq_l2") -> torch.Tensor:
     """Dispatch to the heuristic called ``name`` (one of :data:`HEURISTICS`)."""
     if name == "interchangeable":
-        return interchangeable(z_pred, goal, in_hand, delta)
+        return interchangeable(z_pred, goal, in_hand, delta, match_cost)
     if name == "sequential":
         if order is None:
             raise ValueError("the sequential heuristic needs the goal sequence (order)")
         return sequential(z_pred, goal, in_hand, delta, order)
     if name == "l2":
-        return l2(z_pred, goal)
+        return l2(z_pred, goal, "l2" if match_cost == "step" else match_cost)
     raise ValueError(f"unknown heuristic {name!r}; choose one of {', '.join(HEURISTICS)}")

@@ -23,7 +23,7 @@ from typing import Any
 
 import torch
 
-from planning.heuristics import HEURISTICS, heuristic
+from planning.heuristics import HEURISTICS, MATCH_COSTS, heuristic
 from planning.models import PlanningModel
 from sim.blocks import WORKSPACE_X, WORKSPACE_Y
 from sim.config import ConfigError, check_choices, check_min, option
@@ -37,6 +37,8 @@ class SearchConfig:
     heuristic: str = option("interchangeable", choices=HEURISTICS,
                             help="interchangeable (Alg. 1, Cubes), sequential (Alg. 2, Shapes) "
                                  "or l2 (Alg. 3, FWM-L2 baseline)")
+    match_cost: str = option("l2", choices=MATCH_COSTS,
+                             help="per-pair cost the object matching minimises (Alg. 1 and 3)")
     memory_budget: int = option(2**30, help="bytes of working memory per chunk of candidates")
     keep_grid: bool = option(False, help="return every candidate's heuristic (heat maps)")
 
@@ -114,13 +116,13 @@ def pairs_per_chunk(model: PlanningModel, num_objects: int, goal_objects: int, l
     return budget // need
 
 
-def _score(model: PlanningModel, z: torch.Tensor, goal: Goal, name: str, actions: torch.Tensor,
-           world: torch.Tensor) -> torch.Tensor:
+def _score(model: PlanningModel, z: torch.Tensor, goal: Goal, cfg: SearchConfig,
+           actions: torch.Tensor, world: torch.Tensor) -> torch.Tensor:
     """Each member's heuristic ``(M, B)`` of action ``actions[b]`` in world ``world[b]``."""
     z_pred = model.predict_next(z[:, world], actions)
     order = goal.order[world] if goal.order is not None else None
-    return heuristic(name, z_pred.float(), goal.z[:, world].float(), model.in_hand(z_pred).float(),
-                     model.delta, order)
+    return heuristic(cfg.heuristic, z_pred.float(), goal.z[:, world].float(),
+                     model.in_hand(z_pred).float(), model.delta, order, cfg.match_cost)
 
 
 def _candidate_actions(points: torch.Tensor, holding: torch.Tensor, world: torch.Tensor,
@@ -153,8 +155,7 @@ def decide(model: PlanningModel, obs: Any, goal: Goal, holding: torch.Tensor,
     for s in range(0, total, chunk):
         flat = torch.arange(s, s + chunk, device=model.device).clamp_(max=total - 1)
         world, cand = flat // n, flat % n + start
-        h = _score(model, z, goal, config.heuristic,
-                   _candidate_actions(points, holding, world, cand), world)
+        h = _score(model, z, goal, config, _candidate_actions(points, holding, world, cand), world)
         values[:, s : s + chunk] = h[:, : min(chunk, total - s)]
     values = values.view(m, w, n)
     mean = values.mean(0)

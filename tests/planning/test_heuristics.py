@@ -101,3 +101,15 @@ def test_unknown_heuristic_and_missing_order() -> None:
         heuristic("nope", GOAL, GOAL, torch.zeros(3), DELTA)
     with pytest.raises(ValueError, match="order"):
         heuristic("sequential", GOAL, GOAL, torch.zeros(3), DELTA)
+
+
+def test_match_costs_change_only_the_matching() -> None:
+    # p0 on g0, p1 half-way to g1: every cost matches p0-g0, p1-g1 (far, on the ground: +2).
+    goal = torch.tensor([[0.0, 0.0], [4.0, 0.0]])
+    pred = torch.tensor([[0.0, 0.0], [2.0, 0.0]])
+    for cost in ("sq_l2", "l2", "step"):
+        torch.testing.assert_close(interchangeable(pred, goal, torch.zeros(2), DELTA, cost),
+                                   torch.tensor(2.0))
+    torch.testing.assert_close(l2(pred, goal, "l2"), torch.tensor(4.0))
+    with pytest.raises(ValueError, match="unknown match cost"):
+        interchangeable(pred, goal, torch.zeros(2), DELTA, "manhattan")

@@ -179,3 +179,47 @@ def test_ensemble_model_refuses_bad_runs(tmp_path) -> None:
         EnsembleModel.from_run(tmp_path / "b", "cubes", 3, delta=0.5)
     with pytest.raises(ConfigError, match="not a training run"):
         EnsembleModel.from_run(tmp_path / "missing", "cubes", 3, delta=0.5)
+
+
+@pytest.mark.parametrize("match_cost", ["l2", "step", "sq_l2"])
+def test_oracle_plans_stack4_in_its_own_model(match_cost: str) -> None:
+    """Closed loop inside the oracle's model (no physics): four cubes stacked in 6 picks and
+    places, the goal being the twin world's final state. Matching on squared L2 instead lets
+    the one held (far) cube pull cubes off their goals and the planner cycles."""
+    model = OracleModel()
+    start = [[0.38, -0.12, 0.015], [0.50, 0.09, 0.015], [0.62, 0.0, 0.015],
+             [0.44, 0.12, 0.015], [0.56, -0.09, 0.015], [0.38, 0.03, 0.015]]
+    final = [list(p) for p in start]
+    for level, obj in enumerate((1, 2, 3)):  # cubes 1..3 onto cube 0
+        final[obj] = [0.38, -0.12, 0.015 + 0.03 * (level + 1)]
+    goal = encode_goal(model, _obs([final]))
+    z = model.encode(_obs([start]))
+    cfg = SearchConfig(grid=GRID, match_cost=match_cost)
+    steps = 0
+    while steps < 10:
+        holding = z[0, :, :, 3].amax(-1) > 0.5
+        dec = decide(_Latent(model), z, goal, holding, cfg)
+        z = model.predict_next(z, dec.action)
+        steps += 1
+        if dec.value.item() < 1e-6:
+            break
+    if match_cost == "sq_l2":
+        assert steps == 10 and dec.value.item() >= 7
+        return
+    assert steps == 6
+    tower = z[0, 0, :4, :3]  # cubes are interchangeable: cubes 1-3 go onto cube 0 in any order
+    torch.testing.assert_close(tower[:, 2].sort().values, torch.tensor([0.5, 1.5, 2.5, 3.5]))
+    torch.testing.assert_close(tower[:, :2], tower[:1, :2].expand(4, 2))
+
+
+class _Latent:
+    """The oracle observing its own latents (encode is the identity)."""
+
+    def __init__(self, model: OracleModel):
+        self._model = model
+        self.members, self.delta, self.device = model.members, model.delta, model.device
+        self.predict_next, self.in_hand = model.predict_next, model.in_hand
+        self.bytes_per_prediction = model.bytes_per_prediction
+
+    def encode(self, z: torch.Tensor) -> torch.Tensor:
+        return z

@@ -154,6 +154,8 @@ class StepReport:
     """The hand held an object before the step, so the action was a place."""
     unstable: np.ndarray
     """The world became unstable in this step."""
+    ik_failed: np.ndarray
+    """The action's target was unreachable: the arm stayed home and the action did nothing."""
     goal: np.ndarray
     """The world's task goal holds after the step."""
     success: np.ndarray
@@ -344,7 +346,7 @@ class EpisodeRunner:
             end |= success | result.unstable
         done = self.active & end
         report = StepReport(action=xy, was_place=was_place, unstable=result.unstable,
-                            goal=self.goal.copy(), success=success,
+                            ik_failed=result.ik_failed, goal=self.goal.copy(), success=success,
                             zero_shot=self.zero_shot.copy(), done=done,
                             episode=self.episode.copy(), steps=steps)
         finished = np.flatnonzero(done)

@@ -633,8 +633,7 @@ def _open_training_data(cfg: TrainConfig) -> tuple[Dataset, ModelConfig]:
 def _run_groups(cfg: TrainConfig, run: Path, ds: Dataset, model_cfg: ModelConfig,
                 ) -> list[list[int]]:
     """The member groups of the run in ``run``: a resumed run's (its checkpoints checked here,
-    not inside a worker), else new ones (``run`` cleared for ``overwrite``; a non-empty
-    ``run`` is refused otherwise)."""
+    not inside a worker), else new ones (``run`` cleared for ``overwrite``)."""
     if cfg.resume and (run / "config.json").is_file():
         groups = json.loads((run / "config.json").read_text())["groups"]
         identity = run_identity(cfg, model_cfg, ds.manifest)
@@ -646,9 +645,6 @@ def _run_groups(cfg: TrainConfig, run: Path, ds: Dataset, model_cfg: ModelConfig
         return groups
     if cfg.overwrite:
         _clear_outputs(run)
-    require(not run.exists() or (run.is_dir() and not any(run.iterdir())),
-            f"output {str(run)!r} exists and is not empty; pass --overwrite or choose "
-            "another --out")
     return split_groups(cfg.ensemble, cfg.workers)
 
 
@@ -698,6 +694,10 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     """
     validate(cfg)
     run = Path(cfg.out)
+    require(cfg.resume or cfg.overwrite or not run.exists()
+            or (run.is_dir() and not any(run.iterdir())),
+            f"output {str(run)!r} exists and is not empty; pass --overwrite or choose "
+            "another --out")
     ds, model_cfg = _open_training_data(cfg)
     groups = _run_groups(cfg, run, ds, model_cfg)
     _write_run_config(cfg, run, ds, model_cfg, groups)

@@ -32,7 +32,8 @@ import numpy as np
 import torch
 import warp as wp
 
-from dataset.collect import STAGES, CollectConfig, run_collection, simulator, validate
+from dataset.collect import run_collection, simulator
+from dataset.jobs import STAGES, CollectConfig, validate
 
 
 def gpu_memory(device: str) -> dict[str, float] | None:

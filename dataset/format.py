@@ -79,8 +79,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from sim.blocks import WORKSPACE_X, WORKSPACE_Y
 from dataset.fileio import TMP_PREFIX, atomic_open, atomic_write_bytes
+from sim.blocks import WORKSPACE_HI, WORKSPACE_LO
+from sim.config import describe_mismatch, resume_mismatch
 from sim.observation import (
     CHANNELS_PER_VIEW,
     SIDE_VIEWS,
@@ -98,8 +99,10 @@ RGB_CHANNELS = (0, 1, 2, 7, 8, 9)
 META_KEYS = ("kind", "env", "split", "tasks", "nobj", "image_size", "crop_size", "obs",
              "config")
 """Keys every writer ``meta`` must have (it may have more; all are stored in the manifest)."""
-RESUME_FREE_CONFIG_KEYS = ("resume", "overwrite")
-"""Config entries that may differ between a run and the run it resumes."""
+RESUME_FREE_CONFIG_KEYS = ("workers", "address", "gpu_per_worker", "threads", "resume",
+                           "overwrite")
+"""Config entries that may differ between a run and the run it resumes: they say how a
+collection runs, not what it writes (the manifest keeps the first run's)."""
 
 # Per-object frame arrays: name -> (dtype, shape after the leading frame dim; K = nobj,
 # S = crop size).
@@ -143,26 +146,22 @@ def shard_name(index: int) -> str:
 
 
 # ------------------------------------------------------------------------ actions
-_WS_LO = (WORKSPACE_X[0], WORKSPACE_Y[0])
-_WS_HI = (WORKSPACE_X[1], WORKSPACE_Y[1])
-
-
 def normalize_action(action: torch.Tensor) -> torch.Tensor:
     """Map actions (..., D >= 2) from metres to workspace coordinates in [−1, 1].
 
     x and y (the first two entries) are scaled so the workspace edges map to ±1; further entries
     (``is_place``) are kept. Shared by training and planning so both see the same coordinates.
     """
-    lo = torch.tensor(_WS_LO, dtype=action.dtype, device=action.device)
-    hi = torch.tensor(_WS_HI, dtype=action.dtype, device=action.device)
+    lo = torch.tensor(WORKSPACE_LO, dtype=action.dtype, device=action.device)
+    hi = torch.tensor(WORKSPACE_HI, dtype=action.dtype, device=action.device)
     xy = (action[..., :2] - lo) * (2.0 / (hi - lo)) - 1.0
     return torch.cat([xy, action[..., 2:]], dim=-1)
 
 
 def denormalize_action(action: torch.Tensor) -> torch.Tensor:
     """Inverse of :func:`normalize_action`: workspace coordinates in [−1, 1] back to metres."""
-    lo = torch.tensor(_WS_LO, dtype=action.dtype, device=action.device)
-    hi = torch.tensor(_WS_HI, dtype=action.dtype, device=action.device)
+    lo = torch.tensor(WORKSPACE_LO, dtype=action.dtype, device=action.device)
+    hi = torch.tensor(WORKSPACE_HI, dtype=action.dtype, device=action.device)
     xy = (action[..., :2] + 1.0) * (0.5 * (hi - lo)) + lo
     return torch.cat([xy, action[..., 2:]], dim=-1)
 
@@ -426,21 +425,13 @@ class DatasetWriter:
 
     def _resume_manifest(self) -> dict:
         manifest = _read_manifest(self.path)
-
-        def comparable(d: dict) -> dict:
-            out = {k: d.get(k) for k in self.meta if k != "config"}
-            out["config"] = {k: v for k, v in d.get("config", {}).items()
-                             if k not in RESUME_FREE_CONFIG_KEYS}
-            return out
-
-        old, new = comparable(manifest), comparable(self.meta)
-        if old != new:
-            diff = sorted(k for k in new if old.get(k) != new[k])
-            if diff == ["config"]:
-                diff = [f"config.{k}" for k in sorted(set(old["config"]) | set(new["config"]))
-                        if old["config"].get(k) != new["config"].get(k)]
+        diff = resume_mismatch({k: manifest.get(k) for k in self.meta if k != "config"},
+                               {k: v for k, v in self.meta.items() if k != "config"}, free=())
+        diff.update({f"config.{k}": v for k, v in resume_mismatch(
+            manifest.get("config", {}), self.meta["config"], RESUME_FREE_CONFIG_KEYS).items()})
+        if diff:
             raise DatasetError(f"cannot resume {str(self.path)!r}: it was made with other "
-                               f"settings ({', '.join(diff)} differ)")
+                               f"settings ({describe_mismatch(diff)})")
         return manifest
 
     def _remove_strays(self) -> None:

@@ -1,8 +1,9 @@
 """Roll a policy out in a batch of worlds and summarise what happened (``fwm sim rollout``).
 
-Every world runs episodes back to back: an episode ends when its task's goal is reached, after
-the task's maximum number of actions, or when the world becomes unstable (then it is counted and
-dropped). Finished worlds are reset individually with a mask, so the others keep their state.
+Every world runs episodes back to back through a :class:`sim.runner.EpisodeRunner`: an episode
+ends when its task's goal is reached, after the task's maximum number of actions, or when the
+world becomes unstable (then it is counted and dropped). Finished worlds are reset individually
+with a mask, so the others keep their state.
 """
 
 from __future__ import annotations
@@ -16,29 +17,32 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from sim.config import ConfigError, check_choice, check_choices, check_min, option, require
 from sim.env import BatchedEnv, EnvConfig
-from sim.experts import make_policy
+from sim.experts import POLICIES, make_policy
 from sim.render import BatchRenderer, tile_views
+from sim.runner import EpisodeRunner, PolicyGroup, StatePolicy, StepReport
 from sim.scene import camera_parameters
-from sim.tasks import get_task, goal_reached, zero_shot_reached
+from sim.tasks import ENVS, Task, get_task
 
 
 @dataclass
 class RolloutConfig:
     """One ``fwm sim rollout`` run."""
 
-    env: str = "cubes"
-    task: str = "stack4"
-    policy: str = "optimal"
-    episodes: int = 4
-    worlds: int = 4
-    device: str = "cpu"
-    seed: int = 0
-    out: str = "runs/rollout"
-    save_states: bool = False
-    images: int = 4
-    """Number of episodes whose final camera views are written as PNG."""
-    colors: str = "single"
+    env: str = option("cubes", help=f"environment: one of {', '.join(ENVS)}")
+    task: str = option("stack4", help="task name of the env (see README)")
+    policy: str = option("optimal", help=f"one of {', '.join(POLICIES)}")
+    episodes: int = option(4, help="episodes to run")
+    worlds: int = option(4, help="worlds simulated in lockstep")
+    device: str = option("cpu", help="cpu, cuda or cuda:N")
+    seed: int = option(0, help="seed of placements and policy")
+    out: str = option("runs/rollout", help="output directory (must be empty or new)")
+    save_states: bool = option(False, help="also write model.xml and each episode's qpos "
+                               "(steps x nq) as .npz")
+    images: int = option(4, help="episodes whose final camera views are written as PNG")
+    colors: str = option("single", help="block colours", choices=("single", "distinct"))
+    overwrite: bool = option(False, help="allow a non-empty --out")
 
 
 def default_config() -> RolloutConfig:
@@ -46,83 +50,109 @@ def default_config() -> RolloutConfig:
     return RolloutConfig()
 
 
+def validate(cfg: RolloutConfig) -> Task:
+    """Check ``cfg`` (nothing is written); returns its task. Raises ConfigError."""
+    check_choice("env", cfg.env, ENVS)
+    check_choice("policy", cfg.policy, POLICIES)
+    check_choices(cfg)
+    check_min("--episodes", cfg.episodes, 1)
+    check_min("--worlds", cfg.worlds, 1)
+    check_min("--images", cfg.images, 0)
+    out = Path(cfg.out)
+    require(cfg.overwrite or not out.exists() or (out.is_dir() and not any(out.iterdir())),
+            f"output {str(out)!r} exists and is not empty; pass --overwrite or choose another "
+            "--out")
+    try:
+        return get_task(cfg.env, cfg.task)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+
+
+class _Outputs:
+    """What a rollout writes besides its summary: PNGs of final views, per-episode states."""
+
+    def __init__(self, cfg: RolloutConfig, env: BatchedEnv, out: Path) -> None:
+        self.cfg, self.env, self.out = cfg, env, out
+        self.renderer = BatchRenderer(env, segmentation=False) if cfg.images > 0 else None
+        (out / "cameras.json").write_text(json.dumps(
+            camera_parameters(env.mj_model, env.scene_config.image_size), indent=2))
+        self.traj: list[list[np.ndarray]] = []
+        if cfg.save_states:
+            (out / "model.xml").write_text(env.export_model_xml())
+            (out / "states").mkdir(exist_ok=True)
+            self.traj = [[q] for q in env.world_qpos()]
+
+    def start_step(self) -> None:
+        if self.cfg.save_states:
+            self.env.start_recording()
+
+    def end_step(self, active: np.ndarray) -> None:
+        """Append the step's physics states of the worlds that were ``active``."""
+        if self.cfg.save_states:
+            rec = self.env.stop_recording()
+            for w in np.flatnonzero(active):
+                self.traj[w].append(rec[:, w])
+
+    def finished(self, report: StepReport) -> None:
+        """Write the final views and states of the episodes that ended in ``report``."""
+        done = report.done
+        if self.renderer is not None and (report.episode[done] < self.cfg.images).any():
+            rgb = self.renderer.render()[0].cpu().numpy()
+            for w in np.flatnonzero(done & (report.episode < self.cfg.images)):
+                cv2.imwrite(str(self.out / f"episode_{report.episode[w]:05d}_views.png"),
+                            tile_views(rgb[w])[..., ::-1])
+        if self.cfg.save_states:
+            for w in np.flatnonzero(done):
+                qpos = np.concatenate([self.traj[w][0][None]] + self.traj[w][1:], axis=0)
+                np.savez_compressed(self.out / "states" / f"episode_{report.episode[w]:05d}.npz",
+                                    qpos=qpos, timestep=self.env.mj_model.opt.timestep)
+
+    def restarted(self, mask: np.ndarray) -> None:
+        """New episodes began in the worlds of ``mask``."""
+        if self.cfg.save_states and mask.any():
+            qpos0 = self.env.world_qpos()
+            for w in np.flatnonzero(mask):
+                self.traj[w] = [qpos0[w]]
+
+
+def _episode_record(report: StepReport, w: int) -> dict:
+    return dict(episode=int(report.episode[w]), success=bool(report.success[w]),
+                actions=int(report.steps[w]), unstable=bool(report.unstable[w]),
+                zero_shot_goal=bool(report.zero_shot[w]))
+
+
 def run_rollout(cfg: RolloutConfig, progress: bool = True) -> dict:
-    """Run ``cfg`` and write ``summary.json``, ``config.json``, PNGs and (optionally) states."""
+    """Run ``cfg`` and write ``summary.json``, ``config.json``, PNGs and (optionally) states.
+
+    Raises ConfigError (before writing anything) for settings that cannot work.
+    """
+    task = validate(cfg)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
-    task = get_task(cfg.env, cfg.task)
     nworld = min(cfg.worlds, cfg.episodes)
     env = BatchedEnv(EnvConfig(env=cfg.env, nworld=nworld, device=cfg.device, seed=cfg.seed,
                                colors=cfg.colors))
+    # One policy over all worlds (not chunks), so a seed gives the episodes it always gave.
     policy = make_policy(cfg.policy, task, env.kinds, nworld, np.random.default_rng(cfg.seed + 1))
-    renderer = BatchRenderer(env, segmentation=False) if cfg.images > 0 else None
-    (out / "cameras.json").write_text(json.dumps(
-        camera_parameters(env.mj_model, env.scene_config.image_size), indent=2))
-    if cfg.save_states:
-        (out / "model.xml").write_text(env.export_model_xml())
-        (out / "states").mkdir(exist_ok=True)
-
-    episode_id = np.arange(nworld)
-    next_id = nworld
-    zero_shot_hit = np.zeros(nworld, bool)
-    active = np.ones(nworld, bool)
-    traj: list[list[np.ndarray]] = [[q] for q in env.world_qpos()] if cfg.save_states else []
+    runner = EpisodeRunner(env, [task], [StatePolicy(policy)],
+                           groups=[PolicyGroup(0, np.arange(nworld))], episodes=cfg.episodes)
+    outputs = _Outputs(cfg, env, out)
     episodes: list[dict] = []
     start = time.perf_counter()
     bar = tqdm(total=cfg.episodes, desc=f"{cfg.env}/{cfg.task}/{cfg.policy}", unit="ep",
                disable=not progress)
     interrupted = False
     try:
-        while active.any():
-            pos, quat = env.object_poses()
-            xy = policy.act(pos, quat, env.held)
-            if cfg.save_states:
-                env.start_recording()
-            result = env.step(xy, active=active)
-            if cfg.save_states:
-                rec = env.stop_recording()
-                for w in np.flatnonzero(active):
-                    traj[w].append(rec[:, w])
-            steps = env.episode_steps
-            pos, quat = env.object_poses()
-            success = goal_reached(task, env.kinds, pos, quat, env.held) & ~result.unstable
-            if task.split == "train":
-                zero_shot_hit |= zero_shot_reached(cfg.env, env.kinds, pos, quat, env.held)
-            done = active & (success | result.unstable | (steps >= task.max_actions))
-            if not done.any():
-                continue
-            if renderer is not None and (episode_id[done] < cfg.images).any():
-                rgb = renderer.render()[0].cpu().numpy()
-                for w in np.flatnonzero(done):
-                    if episode_id[w] < cfg.images:
-                        cv2.imwrite(str(out / f"episode_{episode_id[w]:05d}_views.png"),
-                                    tile_views(rgb[w])[..., ::-1])
-            for w in np.flatnonzero(done):
-                episodes.append(dict(
-                    episode=int(episode_id[w]), success=bool(success[w]), actions=int(steps[w]),
-                    unstable=bool(result.unstable[w]), zero_shot_goal=bool(zero_shot_hit[w]),
-                ))
-                if cfg.save_states:
-                    qpos = np.concatenate([traj[w][0][None]] + traj[w][1:], axis=0)
-                    np.savez_compressed(out / "states" / f"episode_{episode_id[w]:05d}.npz",
-                                        qpos=qpos, timestep=env.mj_model.opt.timestep)
-                bar.update(1)
-            done_w = np.flatnonzero(done)
-            nrestart = min(len(done_w), cfg.episodes - next_id)
-            active[done_w[nrestart:]] = False
-            if nrestart:
-                restart = np.zeros(nworld, bool)
-                restart[done_w[:nrestart]] = True
-                env.reset(restart)
-                policy.reset(restart)
-                episode_id[restart] = np.arange(next_id, next_id + nrestart)
-                next_id += nrestart
-                zero_shot_hit[restart] = False
-                if cfg.save_states:
-                    qpos0 = env.world_qpos()
-                    for w in done_w[:nrestart]:
-                        traj[w] = [qpos0[w]]
+        while runner.active.any():
+            active = runner.active.copy()
+            outputs.start_step()
+            report = runner.step()
+            outputs.end_step(active)
+            outputs.finished(report)
+            episodes += [_episode_record(report, w) for w in np.flatnonzero(report.done)]
+            bar.update(int(report.done.sum()))
+            outputs.restarted(runner.reset_done())
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -155,3 +185,6 @@ def summarize(cfg: RolloutConfig, episodes: list[dict], env: BatchedEnv, wall: f
         interrupted=interrupted,
         per_episode=episodes,
     )
+
+
+__all__ = ["RolloutConfig", "default_config", "run_rollout", "summarize", "validate"]

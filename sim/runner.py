@@ -211,6 +211,7 @@ class EpisodeRunner:
         self.fixed_length = fixed_length
         self.episodes_cap = episodes
         self.timer: Timer = timer or (lambda _stage: nullcontext())
+        self.threads = threads
         self.pool = thread_pool(threads) if threads > 1 and len(self.groups) > 1 else None
         self.active = np.ones(nworld, bool)
         """Worlds still running episodes (a finished world without budget goes inactive)."""

@@ -8,15 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from dataset.collect import (
-    CollectConfig,
-    CollectError,
-    plan_shards,
-    run_collection,
-    shard_seeds,
-    validate,
-)
-from dataset.format import open_dataset
+from dataset.collect import run_collection
+from dataset.format import DatasetError, open_dataset
+from dataset.jobs import CollectConfig, plan_shards, shard_seeds, validate
+from sim.config import ConfigError
 from sim.env import BatchedEnv, EnvConfig
 from sim.observation import FactoredObserver
 from sim.tasks import default_kinds, get_task, goal_reached
@@ -44,7 +39,7 @@ def test_shards_have_fixed_sizes_and_seeds():
     (dict(kind="ranking", examples=2, candidates=1), "candidates"),
 ])
 def test_bad_configs_are_named(kwargs, needle):
-    with pytest.raises(ValueError, match=needle):
+    with pytest.raises(ConfigError, match=needle):
         validate(CollectConfig(**kwargs))
 
 
@@ -116,5 +111,5 @@ def test_resume_with_other_settings_is_refused(tmp_path):
     out = tmp_path / "d"
     out.mkdir()
     (out / "stray.txt").write_text("x")
-    with pytest.raises(CollectError, match="not empty"):
+    with pytest.raises(DatasetError, match="not empty"):
         run_collection(CollectConfig(transitions=2, out=str(out)), progress=False)

@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 import pytest
 
-from fwm.commands.data import SCALE, frame_panel
 from dataset.format import OBJECT_FIELDS, DatasetWriter, concat_frames, frame_arrays, shard_name
+from dataset.inspect import SCALE, frame_panel
 from sim.env import BatchedEnv, EnvConfig
 from sim.experts import make_policy
 from sim.observation import FactoredObserver

@@ -52,10 +52,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dataset.format import RGB_CHANNELS
 from sim.config import option
 
 # Channel layout of a 14-channel object image: per view [R, G, B, x→, y↓, x←, y↑].
-RGB_CHANNELS: tuple[int, ...] = (0, 1, 2, 7, 8, 9)
 COORD_CHANNELS: tuple[int, ...] = (3, 4, 5, 6, 10, 11, 12, 13)
 
 

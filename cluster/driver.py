@@ -9,6 +9,8 @@
   one long-lived Ray actor per worker (a worker keeps its simulator or model between jobs),
   a job whose worker died re-run on a fresh actor, one tqdm bar, every actor killed on Ctrl-C
   or an error. Results come back in payload order.
+* :class:`WorkerPool` keeps a plan's actors alive across many :meth:`WorkerPool.run` batches
+  (``run_jobs`` is one pool used once), e.g. for a planner's every decision.
 * :func:`report_progress` is the one progress channel: a job calls it with the amount it has
   done so far; inline it advances the bar directly, on a Ray worker (any node) it goes through
   a small progress actor that the driver drains into the same bar.
@@ -273,24 +275,123 @@ def run_jobs(fn: JobFn, payloads: Sequence, plan: WorkerPlan, *, max_retries: in
     counts ``progress(result)`` per job (default 1) towards ``total`` (default: the number of
     jobs, or unknown with ``progress``) in ``progress_unit``; jobs may advance it as they go
     with :func:`report_progress`. Ctrl-C (or any error) kills all actors before re-raising.
+    One call is one :class:`WorkerPool` used once.
     """
-    results: list = [None] * len(payloads)
-    bar = _Bar(tqdm(total=total if total is not None else (None if progress else len(payloads)),
-                    desc=desc or None, unit=progress_unit, disable=not show_progress,
-                    dynamic_ncols=True), progress or (lambda _result: 1.0), len(payloads))
+    with WorkerPool(plan, max_retries=max_retries) as pool:
+        return pool.run(fn, payloads, on_result=on_result, progress=progress, total=total,
+                        progress_unit=progress_unit, desc=desc, show_progress=show_progress)
 
-    def finish(i: int, result: Any) -> None:
-        bar.finish(i, result)
-        results[i] = on_result(i, result) if on_result else result
 
-    try:
-        if plan.inline:
-            _run_inline(fn, payloads, plan.workers[0], bar, finish)
-        elif payloads:
-            _run_on_actors(fn, payloads, plan.workers, max_retries, bar, finish)
-    finally:
-        bar.bar.close()
-    return results
+class WorkerPool:
+    """The workers of a :class:`WorkerPlan`, kept alive across many batches of jobs.
+
+    :meth:`run` is :func:`run_jobs` on the pool's actors (started on first use, one per
+    worker, restarted when one dies); leaving the ``with`` block (or :meth:`close`) kills them.
+    For work that fans out many times in a row, e.g. every decision of a planner split over
+    workers that keep their model loaded. Inline plans run in this process.
+    """
+
+    def __init__(self, plan: WorkerPlan, max_retries: int = 2) -> None:
+        self.plan, self.max_retries = plan, max_retries
+        self._actors: list = []
+        self._sink = None
+
+    def __enter__(self) -> WorkerPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Kill the pool's actors (a later :meth:`run` starts fresh ones)."""
+        if self._actors or self._sink is not None:
+            import ray
+
+            for actor in [*self._actors, self._sink]:
+                if actor is not None:
+                    ray.kill(actor)
+        self._actors, self._sink = [], None
+
+    def run(self, fn: JobFn, payloads: Sequence, *,
+            on_result: Callable[[int, Any], Any] | None = None,
+            progress: Callable[[Any], float] | None = None, total: float | None = None,
+            progress_unit: str = "job", desc: str = "", show_progress: bool = True) -> list:
+        """Run ``fn(payload, spec)`` for every payload (see :func:`run_jobs`). An error or
+        Ctrl-C kills the pool's actors before re-raising."""
+        results: list = [None] * len(payloads)
+        bar = _Bar(tqdm(total=total if total is not None else (None if progress
+                                                                else len(payloads)),
+                        desc=desc or None, unit=progress_unit, disable=not show_progress,
+                        dynamic_ncols=True), progress or (lambda _result: 1.0), len(payloads))
+
+        def finish(i: int, result: Any) -> None:
+            bar.finish(i, result)
+            results[i] = on_result(i, result) if on_result else result
+
+        try:
+            if self.plan.inline:
+                _run_inline(fn, payloads, self.plan.workers[0], bar, finish)
+            elif payloads:
+                self._run_on_actors(fn, payloads, bar, finish)
+        except BaseException:
+            self.close()
+            raise
+        finally:
+            bar.bar.close()
+        return results
+
+    def _start(self, spec: WorkerSpec):
+        import ray
+
+        return ray.remote(_Worker).options(num_cpus=spec.num_cpus, num_gpus=spec.num_gpus,
+                                           max_restarts=0, max_task_retries=0).remote(
+            spec, self._sink)
+
+    def _run_on_actors(self, fn: JobFn, payloads: Sequence, bar: _Bar,
+                       finish: Callable[[int, Any], None]) -> None:
+        import ray
+        import ray.exceptions as rex
+
+        died = tuple(getattr(rex, name) for name in _DIED if hasattr(rex, name))
+        specs = self.plan.workers
+        if self._sink is None:
+            self._sink = ray.remote(num_cpus=0)(_ProgressSink).remote()
+        while len(self._actors) < min(len(specs), len(payloads)):
+            self._actors.append(self._start(specs[len(self._actors)]))
+        actors = self._actors
+
+        def drain() -> None:
+            for job, attempt, amount in ray.get(self._sink.take.remote()):
+                bar.report(job, attempt, amount)
+
+        fn_ref = ray.put(fn)
+        idle, todo = deque(range(len(actors))), deque(range(len(payloads)))
+        attempts = [0] * len(payloads)
+        inflight: dict = {}
+        while todo or inflight:
+            while todo and idle:
+                slot, i = idle.popleft(), todo.popleft()
+                ref = actors[slot].run.remote(fn_ref, payloads[i], i, attempts[i])
+                inflight[ref] = (i, slot)
+            ready, _ = ray.wait(list(inflight), num_returns=1, timeout=0.5)
+            drain()
+            for ref in ready:
+                i, slot = inflight.pop(ref)
+                try:
+                    result = ray.get(ref)
+                except died as err:
+                    attempts[i] += 1
+                    if attempts[i] > self.max_retries:
+                        raise RuntimeError(f"job {i} failed: its worker died {attempts[i]} "
+                                           f"times (last: {type(err).__name__})") from err
+                    bar.retry(i)
+                    ray.kill(actors[slot])
+                    time.sleep(0.5 * attempts[i])
+                    actors[slot] = self._start(specs[slot])
+                    todo.appendleft(i)
+                else:
+                    finish(i, result)
+                idle.append(slot)
 
 
 def _run_inline(fn: JobFn, payloads: Sequence, spec: WorkerSpec, bar: _Bar,
@@ -305,57 +406,5 @@ def _run_inline(fn: JobFn, payloads: Sequence, spec: WorkerSpec, bar: _Bar,
         _REPORT = None
 
 
-def _run_on_actors(fn: JobFn, payloads: Sequence, specs: Sequence[WorkerSpec],
-                   max_retries: int, bar: _Bar, finish: Callable[[int, Any], None]) -> None:
-    import ray
-    import ray.exceptions as rex
-
-    died = tuple(getattr(rex, name) for name in _DIED if hasattr(rex, name))
-    sink = ray.remote(num_cpus=0)(_ProgressSink).remote()
-    actor_cls = ray.remote(_Worker)
-
-    def start(spec: WorkerSpec):
-        return actor_cls.options(num_cpus=spec.num_cpus, num_gpus=spec.num_gpus,
-                                 max_restarts=0, max_task_retries=0).remote(spec, sink)
-
-    def drain() -> None:
-        for job, attempt, amount in ray.get(sink.take.remote()):
-            bar.report(job, attempt, amount)
-
-    fn_ref = ray.put(fn)
-    actors = [start(s) for s in specs[: len(payloads)]]
-    idle, todo = deque(range(len(actors))), deque(range(len(payloads)))
-    attempts = [0] * len(payloads)
-    inflight: dict = {}
-    try:
-        while todo or inflight:
-            while todo and idle:
-                slot, i = idle.popleft(), todo.popleft()
-                ref = actors[slot].run.remote(fn_ref, payloads[i], i, attempts[i])
-                inflight[ref] = (i, slot)
-            ready, _ = ray.wait(list(inflight), num_returns=1, timeout=0.5)
-            drain()
-            for ref in ready:
-                i, slot = inflight.pop(ref)
-                try:
-                    result = ray.get(ref)
-                except died as err:
-                    attempts[i] += 1
-                    if attempts[i] > max_retries:
-                        raise RuntimeError(f"job {i} failed: its worker died {attempts[i]} "
-                                           f"times (last: {type(err).__name__})") from err
-                    bar.retry(i)
-                    ray.kill(actors[slot])
-                    time.sleep(0.5 * attempts[i])
-                    actors[slot] = start(specs[slot])
-                    todo.appendleft(i)
-                else:
-                    finish(i, result)
-                idle.append(slot)
-    finally:
-        for actor in [*actors, sink]:
-            ray.kill(actor)
-
-
-__all__ = ["JobFn", "WorkerPlan", "WorkerSpec", "check_device", "local_resources",
+__all__ = ["JobFn", "WorkerPlan", "WorkerPool", "WorkerSpec", "check_device", "local_resources",
            "plan_workers", "report_progress", "run_jobs"]

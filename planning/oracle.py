@@ -12,8 +12,9 @@ squared distance in cube units (:data:`DELTA` = 0.25: within half a cube, 1.5 cm
 
 Ideal primitives (``is_place`` decides, as in the environment):
 
-- ``pick(x, y)`` with nothing held: of the blocks whose footprint (grown by ``pick_tolerance``)
-  contains ``(x, y)``, the one with the highest top is grasped: in hand, centred under the
+- ``pick(x, y)`` with nothing held: of the blocks whose footprint (grown by ``pick_tolerance``,
+  and cut to ``pick_radius`` around its centre if given) contains ``(x, y)``, the one with the
+  highest top is grasped: in hand, centred under the
   gripper, lifted to :data:`HELD_HEIGHT`. Nothing there: no change.
 - ``place(x, y)`` while holding: the held block is centred at ``(x, y)`` and rests on the
   highest top among the blocks its footprint overlaps (by more than :data:`CONTACT_OVERLAP`),
@@ -67,14 +68,19 @@ class OracleObservation:
 class OracleModel:
     """Ground-truth latents and ideal pick/place behind :class:`planning.models.PlanningModel`.
 
-    ``members`` identical copies (default 1) exercise the ensemble code paths.
+    ``members`` identical copies (default 1) exercise the ensemble code paths. ``pick_radius``
+    [m] (per axis) keeps picks near a block's centre: in the simulator the fingers centre a
+    block along x only, so a pick off-centre along y carries that offset into the place (and a
+    pick near an edge brings a finger pad down onto the block).
     """
 
     def __init__(self, members: int = 1, device: str | torch.device = "cpu",
-                 pick_tolerance: float = 0.0, delta: float = DELTA):
+                 pick_tolerance: float = 0.0, delta: float = DELTA,
+                 pick_radius: float | None = None):
         self.members = int(members)
         self.device = torch.device(device)
         self.pick_tolerance = float(pick_tolerance)
+        self.pick_radius = pick_radius
         self.delta = float(delta)
 
     def encode(self, obs: OracleObservation) -> torch.Tensor:
@@ -110,7 +116,10 @@ class OracleModel:
     def _pick(self, z: torch.Tensor, xy: torch.Tensor, held: torch.Tensor) -> torch.Tensor:
         """One-hot ``(M, B, K)``: the top block whose grown footprint contains ``xy``."""
         tol = self.pick_tolerance / UNIT
-        inside = ((xy - z[..., 0:2]).abs() <= z[..., 4:6] + tol).all(-1) & ~held
+        reach = z[..., 4:6] + tol
+        if self.pick_radius is not None:
+            reach = reach.clamp(max=self.pick_radius / UNIT)
+        inside = ((xy - z[..., 0:2]).abs() <= reach).all(-1) & ~held
         top = torch.where(inside, z[..., 2] + z[..., 6], torch.full_like(z[..., 2], -1e9))
         best = top.argmax(-1, keepdim=True)
         one_hot = torch.zeros_like(inside).scatter_(-1, best, True)

@@ -21,7 +21,8 @@ through the shared :class:`sim.runner.EpisodeRunner`:
 
 Success = the task's goal predicate holds after the step **and** every block is at rest
 (linear speed below :data:`REST_LINEAR`, angular below :data:`REST_ANGULAR`, measured after
-the primitive's settle phase). Every other ending is a failure with a reason: ``not_at_rest``,
+the primitive's settle phase). A record also holds the blocks' final centres
+(``final_positions``). Every other ending is a failure with a reason: ``not_at_rest``,
 ``unstable``, ``ik_failed`` or ``budget``.
 """
 
@@ -233,8 +234,10 @@ def plan_round(env: BatchedEnv, task: Task, model: Any, decider: Decider,
                 result.frame_actions.setdefault(w, []).append(report.action[w].copy())
         ik = _stop_ik_failures(runner, report)
         rest = blocks_at_rest(env)
+        pos = env.object_poses()[0]
         for w in np.flatnonzero(report.done | ik):
             records[int(w)] = _ending(task, report, ik, rest, int(w), steps[int(w)])
+            records[int(w)]["final_positions"] = pos[w].round(5).tolist()
     _grab_frames(runner, gif, np.ones(env.nworld, bool), result)
     result.episodes = [records[w] for w in sorted(records)]
     result.latencies = [e["latency"] for e in policy.log]

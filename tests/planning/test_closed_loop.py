@@ -1,0 +1,127 @@
+"""Closed-loop planning in the simulator with the oracle: stack4 is built, success means goal
+and rest, and a decision split over two Ray workers chooses exactly the unsharded action."""
+
+import numpy as np
+import pytest
+import torch
+
+from cluster.driver import WorkerPool, plan_workers
+from cluster.runtime import shutdown_ray
+from planning.closed_loop import REASONS, blocks_at_rest, expert_goals, local_decider, plan_round
+from planning.evaluate import (
+    ModelSpec,
+    load_model,
+    oracle_pick_radius,
+    resolve_tasks,
+    search_heuristic,
+)
+from planning.grid_workers import ShardedDecider, grid_ranges
+from planning.oracle import OracleModel, OracleObservation
+from planning.search import SearchConfig, decide, encode_goal
+from planning.summary import wilson
+from sim.blocks import BlockType
+from sim.config import ConfigError
+from sim.env import BatchedEnv, EnvConfig
+from sim.tasks import get_task, goal_reached
+
+GRID = 50
+
+
+@pytest.mark.slow
+def test_oracle_builds_stack4_in_the_simulator() -> None:
+    """(~80-130 s on 2 CPU cores.) Two worlds: goals from the expert twin, then the oracle
+    planner in physics."""
+    env = BatchedEnv(EnvConfig(nworld=2, seed=1))
+    task = get_task("cubes", "stack4")
+    qpos = env.sample_placements(2)
+    active = np.ones(2, bool)
+    goals = expert_goals(env, task, qpos, active, seed=0, observer=None, oracle=True)
+    assert goals.ok.all() and (goals.actions == 6).all()
+    assert sorted(goals.order[0].tolist()) == sorted(set(goals.order[0].tolist()))
+    model = OracleModel(pick_radius=oracle_pick_radius(GRID))
+    cfg = SearchConfig(grid=GRID, heuristic="interchangeable")
+    result = plan_round(env, task, model, local_decider(model), cfg, qpos, goals, active, None,
+                        keep_heatmap=True)
+    assert [e["reason"] for e in result.episodes] == ["success", "success"]
+    pos, quat = env.object_poses()
+    assert goal_reached(task, env.kinds, pos, quat, env.held).all() and blocks_at_rest(env).all()
+    for e in result.episodes:
+        assert e["actions"] == len(e["heuristic"]) == len(e["chosen"]) <= 8
+        assert e["heuristic"][-1] < 1.0 and e["disagreement"] == [0.0] * e["actions"]
+        np.testing.assert_allclose(np.sort(np.asarray(e["final_positions"])[:, 2])[-1],
+                                   0.105, atol=0.005)  # top cube of a 4-stack
+    assert result.heatmap.shape == (GRID, GRID) and len(result.latencies) >= 6
+    assert set(REASONS) >= {e["reason"] for e in result.episodes}
+
+
+def _states(seed: int) -> tuple[OracleObservation, OracleObservation, torch.Tensor]:
+    """Three worlds of six cubes (one holding cube 2) and goals that stack some of them."""
+    g = np.random.default_rng(seed)
+    pos = np.zeros((3, 6, 3))
+    pos[..., 0] = g.uniform(0.37, 0.63, (3, 6))
+    pos[..., 1] = g.uniform(-0.13, 0.13, (3, 6))
+    pos[..., 2] = 0.015
+    held = np.zeros((3, 6), bool)
+    held[1, 2] = True
+    goal = pos.copy()
+    goal[:, 1, :2] = goal[:, 0, :2]
+    goal[:, 1, 2] = 0.045
+    quat = torch.tensor([1.0, 0, 0, 0]).expand(3, 6, 4)
+    kinds = (BlockType.CUBE,) * 6
+
+    def obs(p, h):
+        return OracleObservation(torch.as_tensor(p), quat, kinds, torch.as_tensor(h))
+
+    return obs(pos, held), obs(goal, np.zeros_like(held)), torch.as_tensor(held.any(1))
+
+
+def test_grid_sharded_over_two_ray_workers_chooses_the_unsharded_actions() -> None:
+    spec = ModelSpec("oracle", "cubes", 0.25, (3,), "cpu", "fp32", 20)
+    model = load_model(spec)
+    assert model.members == 3
+    plan = plan_workers(2, device="cpu")
+    try:
+        with WorkerPool(plan) as pool:
+            sharded = ShardedDecider(pool, spec, 2)
+            for seed in range(3):
+                for heuristic in ("interchangeable", "l2"):
+                    obs, goal_obs, holding = _states(seed)
+                    goal = encode_goal(model, goal_obs)
+                    cfg = SearchConfig(grid=20, heuristic=heuristic, keep_grid=True)
+                    ref = decide(model, obs, goal, holding, cfg)
+                    got = sharded(obs, goal, holding, cfg)
+                    assert torch.equal(got.index, ref.index)
+                    assert torch.equal(got.value, ref.value)
+                    assert torch.equal(got.member_values, ref.member_values)
+                    assert torch.equal(got.grid_values, ref.grid_values)
+    finally:
+        if plan.embedded:
+            shutdown_ray()
+
+
+def test_grid_ranges_cover_the_grid() -> None:
+    assert grid_ranges(10, 3) == [(0, 3), (3, 7), (7, 10)]
+    assert grid_ranges(2, 4) == [(0, 1), (1, 2)]
+
+
+def test_tasks_splits_and_grammar_strings() -> None:
+    assert [t.name for t in resolve_tasks("cubes", ("train",))] == ["stack4"]
+    assert len(resolve_tasks("shapes", ("all",))) == 16
+    custom = resolve_tasks("shapes", ("2b2b1l1r",))[0]
+    assert custom.split == "zero_shot" and custom.nparts == 6
+    with pytest.raises(ConfigError, match="cannot build '1l1l1l1r'"):
+        resolve_tasks("shapes", ("1l1l1l1r",))
+    with pytest.raises(ConfigError, match="unknown shapes task '3b'"):
+        resolve_tasks("shapes", ("3b",))
+    with pytest.raises(ConfigError, match="unknown cubes task 'tower9'"):
+        resolve_tasks("cubes", ("tower9",))
+    assert search_heuristic("cubes", "fwm") == "interchangeable"
+    assert search_heuristic("shapes", "fwm") == "sequential"
+    assert search_heuristic("shapes", "l2") == "l2"
+
+
+def test_wilson_interval() -> None:
+    lo, hi = wilson(95, 100)
+    assert lo == pytest.approx(0.8882, abs=1e-3) and hi == pytest.approx(0.9785, abs=1e-3)
+    assert wilson(0, 0) == (0.0, 1.0)
+    assert wilson(0, 10)[0] == pytest.approx(0.0) and wilson(10, 10)[1] == pytest.approx(1.0)

@@ -603,7 +603,7 @@ def resume_config(run: str | Path, **given: Any) -> TrainConfig:
     diff = resume_mismatch(stored, given, free=RESUME_FREE)
     require(not diff, f"cannot resume {str(run)!r} with other settings: "
             f"{describe_mismatch(diff)}")
-    return TrainConfig(**{**stored, **given, "resume": True, "overwrite": False,
+    return TrainConfig(**{**stored, "overwrite": False, **given, "resume": True,
                           "out": str(run)})
 
 

@@ -133,7 +133,6 @@ def test_ctrl_c_keeps_the_last_epoch_and_resume_finishes(data, tmp_path):
         (("--device", "cuda:3"), "cuda"),
         (("--val-fraction", "1.5"), "val_fraction"),
         (("--dtype", "float16"), "--dtype"),
-        (("--resume", "--overwrite"), "exclude each other"),
     ],
 )
 def test_bad_training_input_gives_one_line_and_exit_code_2(data, tmp_path, args, needle):

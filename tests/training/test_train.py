@@ -221,6 +221,8 @@ def test_another_configuration_is_refused(trained_run):
         resume_config(cfg.out, lr=1e-3)
     resumed = resume_config(cfg.out, epochs=cfg.epochs + 1, workers=3)  # these may change
     assert resumed.epochs == cfg.epochs + 1 and resumed.lr == cfg.lr and resumed.resume
+    with pytest.raises(ConfigError, match="exclude each other"):
+        train(resume_config(cfg.out, overwrite=True))
 
 
 @pytest.mark.parametrize(("kw", "needle"), [

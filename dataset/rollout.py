@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from dataset.trajectories import TrajectoryRecorder, write_model_xml
 from sim.config import ConfigError, check_choice, check_choices, check_min, option, require
 from sim.env import BatchedEnv, EnvConfig
 from sim.experts import POLICIES, make_policy
@@ -76,22 +77,19 @@ class _Outputs:
         self.renderer = BatchRenderer(env, segmentation=False) if cfg.images > 0 else None
         (out / "cameras.json").write_text(json.dumps(
             camera_parameters(env.mj_model, env.scene_config.image_size), indent=2))
-        self.traj: list[list[np.ndarray]] = []
+        self.traj = TrajectoryRecorder(env) if cfg.save_states else None
         if cfg.save_states:
-            (out / "model.xml").write_text(env.export_model_xml())
+            write_model_xml(env, out)
             (out / "states").mkdir(exist_ok=True)
-            self.traj = [[q] for q in env.world_qpos()]
 
     def start_step(self) -> None:
-        if self.cfg.save_states:
-            self.env.start_recording()
+        if self.traj:
+            self.traj.start_step()
 
     def end_step(self, active: np.ndarray) -> None:
         """Append the step's physics states of the worlds that were ``active``."""
-        if self.cfg.save_states:
-            rec = self.env.stop_recording()
-            for w in np.flatnonzero(active):
-                self.traj[w].append(rec[:, w])
+        if self.traj:
+            self.traj.end_step(active)
 
     def finished(self, report: StepReport) -> None:
         """Write the final views and states of the episodes that ended in ``report``."""
@@ -101,18 +99,14 @@ class _Outputs:
             for w in np.flatnonzero(done & (report.episode < self.cfg.images)):
                 cv2.imwrite(str(self.out / f"episode_{report.episode[w]:05d}_views.png"),
                             tile_views(rgb[w])[..., ::-1])
-        if self.cfg.save_states:
+        if self.traj:
             for w in np.flatnonzero(done):
-                qpos = np.concatenate([self.traj[w][0][None]] + self.traj[w][1:], axis=0)
-                np.savez_compressed(self.out / "states" / f"episode_{report.episode[w]:05d}.npz",
-                                    qpos=qpos, timestep=self.env.mj_model.opt.timestep)
+                self.traj.save(w, self.out / "states" / f"episode_{report.episode[w]:05d}.npz")
 
     def restarted(self, mask: np.ndarray) -> None:
         """New episodes began in the worlds of ``mask``."""
-        if self.cfg.save_states and mask.any():
-            qpos0 = self.env.world_qpos()
-            for w in np.flatnonzero(mask):
-                self.traj[w] = [qpos0[w]]
+        if self.traj:
+            self.traj.restart(mask)
 
 
 def _episode_record(report: StepReport, w: int) -> dict:

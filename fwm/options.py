@@ -87,6 +87,13 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, *,
         parser.add_argument(_flag(f), help=help_, **kw)
 
 
+def add_positional(parser: argparse.ArgumentParser, cls: type, name: str,
+                   nargs: str | None = None) -> None:
+    """The field ``name`` of the dataclass ``cls`` as a positional argument, with its help."""
+    (f,) = [f for f in dataclasses.fields(cls) if f.name == name]
+    parser.add_argument(name, nargs=nargs, help=f.metadata["help"])
+
+
 def config_from_args(cls: type[T], args: argparse.Namespace, **fixed: Any) -> T:
     """An instance of ``cls`` from the parsed ``args`` (fields they hold) and ``fixed``."""
     names = {f.name for f in dataclasses.fields(cls)}

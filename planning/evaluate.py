@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import time
 import zlib
 from dataclasses import asdict, dataclass, replace
 from functools import lru_cache
@@ -319,7 +320,7 @@ def run_shard(job: ShardJob, spec: WorkerSpec, decider: Any = None) -> dict:
 
     cfg, shard = job.cfg, job.shard
     model = load_model(model_spec(cfg, spec.device))
-    env, observer = shard_envs(cfg.env, cfg.worlds, spec.device)
+    env, observer = shard_envs(cfg.env, min(cfg.worlds, cfg.episodes), spec.device)
     env.rng = np.random.default_rng(shard.seed)
     block_qpos = env.sample_placements(env.nworld)
     active = np.arange(env.nworld) < shard.episodes
@@ -389,6 +390,7 @@ def run_plan(cfg: PlanConfig) -> dict:
                      keep_heatmap=s.index == 0)
             for i, s in enumerate(jobs) if s.name not in done]
     interrupted = False
+    start = time.perf_counter()
     try:
         if cfg.grid_workers > 1:
             with grid_decider(cfg, model_spec(cfg)) as (decider, spec):
@@ -400,6 +402,7 @@ def run_plan(cfg: PlanConfig) -> dict:
     records = [done[s.name] for s in jobs if s.name in done]
     summary = summarize(cfg, tasks, records, resolved_delta(cfg), interrupted)
     summary["member_count"] = load_model(model_spec(cfg, device="cpu")).members
+    summary["wall_s"] = time.perf_counter() - start  # this invocation (a resume: its part)
     write_outputs(cfg, out, tasks, jobs, records, summary)
     return summary
 

@@ -11,17 +11,10 @@ the library validates them (``sim.config.ConfigError``: one line, exit 2).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import sys
 
-from fwm.options import add_config_arguments, config_from_args
-
-
-def _positional(parser: argparse.ArgumentParser, cls: type, name: str, nargs: str | None = None,
-                ) -> None:
-    (f,) = [f for f in dataclasses.fields(cls) if f.name == name]
-    parser.add_argument(name, nargs=nargs, help=f.metadata["help"])
+from fwm.options import add_config_arguments, add_positional, config_from_args
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -30,12 +23,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     from planning.report import PlanReportConfig
 
     pl = sub.add_parser("plan", help="closed-loop planning with a trained ensemble or the oracle")
-    _positional(pl, PlanConfig, "model")
+    add_positional(pl, PlanConfig, "model")
     add_config_arguments(pl, PlanConfig, skip=("model",))
     pl.set_defaults(func=plan_command)
 
     rp = sub.add_parser("plan-report", help="Table 3 and Table 1 (markdown) of plan runs")
-    _positional(rp, PlanReportConfig, "plans", nargs="+")
+    add_positional(rp, PlanReportConfig, "plans", nargs="+")
     add_config_arguments(rp, PlanReportConfig, skip=("plans",), required=("out",))
     rp.set_defaults(func=report_command)
 

@@ -11,22 +11,14 @@ the config dataclasses; the library validates them (``sim.config.ConfigError``).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import sys
 
-from fwm.options import add_config_arguments, cli_fields, config_from_args
+from fwm.options import add_config_arguments, add_positional, cli_fields, config_from_args
 
 
 def _progress() -> bool:
     return sys.stderr.isatty() or "FWM_PROGRESS" in os.environ
-
-
-def _positional(parser: argparse.ArgumentParser, cls: type, name: str, nargs: str | None = None,
-                ) -> None:
-    """The field ``name`` of ``cls`` as a positional argument, with the field's help."""
-    (f,) = [f for f in dataclasses.fields(cls) if f.name == name]
-    parser.add_argument(name, nargs=nargs, help=f.metadata["help"])
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -46,12 +38,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     tr.set_defaults(func=train_command)
 
     ev = sub.add_parser("evaluate", help="offline metrics of a trained run (metrics.json)")
-    _positional(ev, EvaluateConfig, "run")
+    add_positional(ev, EvaluateConfig, "run")
     add_config_arguments(ev, EvaluateConfig, skip=("run",), required=("data",))
     ev.set_defaults(func=evaluate_command)
 
     rp = sub.add_parser("report", help="Table 2 (markdown) and Hits@1-vs-eps PNG of runs")
-    _positional(rp, ReportConfig, "runs", nargs="+")
+    add_positional(rp, ReportConfig, "runs", nargs="+")
     add_config_arguments(rp, ReportConfig, skip=("runs",), required=("out",))
     rp.set_defaults(func=report_command)
 

@@ -92,6 +92,11 @@ def test_trained_run_plans_from_images(tmp_path, capsys):
     for name in ("episodes.gif", "final_states.png", "heatmap.png", "config.json"):
         assert (out / name).stat().st_size > 0
 
+    assert main(["plan-report", str(out), "--out", str(tmp_path / "report")]) == 0
+    text = (tmp_path / "report" / "planning.md").read_text()
+    assert "| run | FWM-H | 2 |" in text and "| paper | FWM-H | 20 | 95.0 ±0.0 |" in text
+    assert "| stack4 | train |" in text
+
 
 @pytest.mark.slow
 def test_interrupted_run_resumes_and_states_replay_in_mujoco(tmp_path, capsys, monkeypatch):
@@ -111,7 +116,7 @@ def test_interrupted_run_resumes_and_states_replay_in_mujoco(tmp_path, capsys, m
 
     monkeypatch.setattr(evaluate, "run_shard", interrupt_second)
     code, _ = _plan(capsys, *args)
-    assert code == 130 and calls == [0]
+    assert code == 130 and calls == [0, 1]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] and summary["episodes"] == 1
     first = (out / "shards" / "stack4" / "0000.json").read_text()
@@ -120,7 +125,7 @@ def test_interrupted_run_resumes_and_states_replay_in_mujoco(tmp_path, capsys, m
         calls.append(job.shard.index), real(job, spec, decider))[1])
     code, cap = _plan(capsys, *args, "--resume")
     assert code == 0, cap.err
-    assert calls == [0, 1] and (out / "shards" / "stack4" / "0000.json").read_text() == first
+    assert calls == [0, 1, 1] and (out / "shards" / "stack4" / "0000.json").read_text() == first
     summary = json.loads((out / "summary.json").read_text())
     assert summary["episodes"] == 2 and not summary["interrupted"]
     task = summary["tasks"]["stack4"]

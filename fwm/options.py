@@ -82,7 +82,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, *,
         if f.name in required:
             kw["required"] = True
             kw.pop("default")
-        elif default is not argparse.SUPPRESS:
+        elif default is not argparse.SUPPRESS and "default" not in f.metadata["help"]:
             help_ += f" (default {_show(default)})"
         parser.add_argument(_flag(f), help=help_, **kw)
 

@@ -1,8 +1,18 @@
-"""Shared pytest setup: quiet Warp (kernel-load messages) for readable test output; the dataset
-of the pre-refactor fixture (tests/fixtures/pre_refactor.json), made once per session."""
+"""Shared pytest setup: quiet Warp (kernel-load messages) for readable test output, and the small
+datasets collected with the real simulator that several packages' tests read.
 
-import subprocess
-import sys
+Collecting is the costliest thing the suite does on a CPU (minutes per dataset), so the datasets
+are the ``fwm collect`` commands recorded in ``tests/fixtures/pre_refactor.json``, each run once
+per session on first use: ``tests/dataset`` checks their shards byte for byte against the
+recording, ``tests/training`` and ``tests/fwm`` train and evaluate on them. Tests must not write
+into them.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -10,18 +20,85 @@ import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING
 
-PRE_REFACTOR_COLLECT = ("--env", "cubes", "--split", "train", "--policy", "data",
-                        "--transitions", "48", "--worlds", "4", "--seed", "3",
-                        "--shard-transitions", "24")
-"""The ``fwm collect`` options of the fixture's training set (48 transitions, two shards)."""
+PRE_REFACTOR = Path(__file__).parent / "fixtures" / "pre_refactor.json"
+"""Shard hashes, float64 weights and the commands that made them, recorded before the refactor."""
+RECORDED_ROOT = "/tmp/fx"
+"""The output root of the recorded commands, replaced by a session directory here."""
+
+
+@dataclass(frozen=True)
+class CliResult:
+    """What one ``fwm`` command left: its exit code and the text it wrote."""
+
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+@pytest.fixture
+def fwm(capsys) -> Callable[..., CliResult]:
+    """``fwm(*args)``: run the ``fwm`` command line in this process (``fwm.cli.main``, what the
+    console script calls) without paying an interpreter start-up and imports per call; its exit
+    code (argparse's ``--help`` exit included) and its captured stdout and stderr. Tests of
+    signals, killed processes and Ray workers start real processes instead."""
+    from fwm.cli import main
+
+    def run(*args: str | Path) -> CliResult:
+        capsys.readouterr()
+        try:
+            code = main([str(a) for a in args])
+        except SystemExit as exit_:
+            code = exit_.code
+        out, err = capsys.readouterr()
+        return CliResult(code, out, err)
+
+    return run
 
 
 @pytest.fixture(scope="session")
-def pre_refactor_transitions(tmp_path_factory) -> Path:
-    """The training set the pre-refactor fixture recorded, collected anew with ``fwm collect``
-    (~2-3 min on a CPU); the fixture's shard hashes and trained weights come from it."""
-    out = tmp_path_factory.mktemp("pre_refactor") / "trans"
-    proc = subprocess.run([sys.executable, "-m", "fwm", "collect", *PRE_REFACTOR_COLLECT,
-                           "--out", str(out)], capture_output=True, text=True, timeout=1800)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return out
+def pre_refactor() -> dict:
+    """The recording: ``commands`` (``fwm ...`` lines writing under :data:`RECORDED_ROOT`),
+    ``shards`` (sha256 by path under that root), ``model`` (sha256 per tensor) and ``history``
+    of the float64 training run."""
+    return json.loads(PRE_REFACTOR.read_text())
+
+
+@pytest.fixture(scope="session")
+def recorded_data(tmp_path_factory, pre_refactor) -> Callable[[str], Path]:
+    """``recorded_data(name)``: the dataset of the recorded ``fwm collect ... --out
+    /tmp/fx/<name>`` (``trans``, ``evalset`` or ``rank``), collected in this process on first
+    use and kept for the session."""
+    from fwm.cli import main
+
+    root = tmp_path_factory.mktemp("recorded")
+    collect = [c.split()[1:] for c in pre_refactor["commands"] if c.startswith("fwm collect")]
+    argv = {Path(a[a.index("--out") + 1]).name: a for a in collect}
+    done: dict[str, Path] = {}
+
+    def get(name: str) -> Path:
+        if name not in done:
+            args = [a.replace(RECORDED_ROOT, str(root)) for a in argv[name]]
+            assert main(args) == 0, f"fwm {' '.join(args)} failed"
+            done[name] = root / name
+        return done[name]
+
+    return get
+
+
+@pytest.fixture(scope="session")
+def train_set(recorded_data) -> Path:
+    """48 transitions (6 episodes, two shards) of the Cubes data policy on stack4."""
+    return recorded_data("trans")
+
+
+@pytest.fixture(scope="session")
+def ranking_set(recorded_data) -> Path:
+    """A Cubes zero-shot action-ranking set: 2 examples of the task ``wall`` (the last pick and
+    place of an optimal episode), each with 3 candidates at eps 0.03 and 0.06."""
+    return recorded_data("rank")
+
+
+@pytest.fixture(scope="session")
+def eval_set(recorded_data) -> Path:
+    """A Cubes zero-shot evaluation set: 2 goal-reaching optimal episodes of ``wall``."""
+    return recorded_data("evalset")

@@ -1,4 +1,5 @@
-"""Subprocess smoke tests of the ``fwm`` command line."""
+"""``fwm sim rollout``: a real episode in a subprocess (summary, pictures, states that replay
+in MuJoCo C, the same steps for the same seed), bad input and kept output in this process."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ def _fwm(*args: str) -> subprocess.CompletedProcess:
                           text=True, timeout=900)
 
 
-def test_rollout_writes_summary_pictures_and_replayable_states(tmp_path):
+def test_rollout_writes_summary_pictures_and_replayable_states(fwm, tmp_path):
     out = tmp_path / "run"
     proc = _fwm("sim", "rollout", "--env", "cubes", "--task", "stack4", "--policy", "optimal",
                 "--episodes", "1", "--worlds", "1", "--out", str(out), "--save-states")
@@ -37,11 +38,11 @@ def test_rollout_writes_summary_pictures_and_replayable_states(tmp_path):
     heights = sorted(data.xpos[model.body(f"obj{k}").id][2] for k in range(6))
     assert heights[-1] > 0.09  # the top of a 4-stack stands at ~10.5 cm
 
-    # The same seed on the CPU gives the same episode, step for step.
+    # The same seed on the CPU gives the same episode, step for step (here in this process).
     again = tmp_path / "again"
-    proc = _fwm("sim", "rollout", "--env", "cubes", "--task", "stack4", "--policy", "optimal",
-                "--episodes", "1", "--worlds", "1", "--out", str(again), "--save-states",
-                "--images", "0")
+    proc = fwm("sim", "rollout", "--env", "cubes", "--task", "stack4", "--policy", "optimal",
+               "--episodes", "1", "--worlds", "1", "--out", again, "--save-states",
+               "--images", "0")
     assert proc.returncode == 0, proc.stderr[-2000:]
     np.testing.assert_array_equal(np.load(again / "states" / "episode_00000.npz")["qpos"], qpos)
 
@@ -58,18 +59,18 @@ def test_rollout_writes_summary_pictures_and_replayable_states(tmp_path):
         (("--episodes", "many"), "invalid int"),
     ],
 )
-def test_bad_input_gives_one_line_and_exit_code_2(tmp_path, args, needle):
-    proc = _fwm("sim", "rollout", "--out", str(tmp_path / "x"), *args)
+def test_bad_input_gives_one_line_and_exit_code_2(fwm, tmp_path, args, needle):
+    proc = fwm("sim", "rollout", "--out", tmp_path / "x", *args)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], proc.stderr
     assert not (tmp_path / "x").exists()
 
 
-def test_existing_output_is_not_overwritten(tmp_path):
+def test_existing_output_is_not_overwritten(fwm, tmp_path):
     out = tmp_path / "run"
     out.mkdir()
     (out / "keep.txt").write_text("precious")
-    proc = _fwm("sim", "rollout", "--out", str(out))
+    proc = fwm("sim", "rollout", "--out", out)
     assert proc.returncode == 2 and "exists" in proc.stderr
     assert (out / "keep.txt").read_text() == "precious"

@@ -63,22 +63,22 @@ def uninterrupted(tmp_path_factory) -> Path:
     (("--transitions", "2", "--device", "cuda:7"), "cuda"),
     (("--transitions", "2", "--resume", "--overwrite"), "not allowed with"),
 ])
-def test_usage_errors(tmp_path, args, needle):
-    proc = _fwm("collect", *args, "--out", str(tmp_path / "o"), timeout=120)
+def test_usage_errors(fwm, tmp_path, args, needle):
+    proc = fwm("collect", *args, "--out", tmp_path / "o")
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert needle in proc.stderr and proc.stderr.count("\n") == 1
     assert not (tmp_path / "o").exists()
 
 
-def test_existing_dataset_is_kept_unless_overwrite_or_resume(uninterrupted):
+def test_existing_dataset_is_kept_unless_overwrite_or_resume(fwm, uninterrupted):
     before = _shards(uninterrupted)
-    proc = _fwm("collect", *EVAL_SET, "--out", str(uninterrupted), timeout=120)
+    proc = fwm("collect", *EVAL_SET, "--out", uninterrupted)
     assert proc.returncode == 2 and "--overwrite" in proc.stderr
     other = [a if a != "5" else "6" for a in EVAL_SET]
-    proc = _fwm("collect", *other, "--out", str(uninterrupted), "--resume", timeout=120)
+    proc = fwm("collect", *other, "--out", uninterrupted, "--resume")
     assert proc.returncode == 2 and "config.seed" in proc.stderr
     assert _shards(uninterrupted) == before
-    done = _fwm("collect", *EVAL_SET, "--out", str(uninterrupted), "--resume", timeout=300)
+    done = fwm("collect", *EVAL_SET, "--out", uninterrupted, "--resume")
     assert done.returncode == 0, done.stderr[-2000:]
     assert json.loads((uninterrupted / "summary.json").read_text())["shards"]["skipped"] == 3
 

@@ -1,10 +1,8 @@
-"""``fwm data info|show`` on small datasets of real Cubes rollouts (CPU), run as subprocesses."""
+"""``fwm data info|show`` on small datasets of real Cubes rollouts (CPU), run in this process."""
 
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -19,11 +17,6 @@ from sim.observation import FactoredObserver
 from sim.tasks import get_task, goal_reached
 
 STEPS = 3
-
-
-def _fwm(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "fwm", *args], capture_output=True,
-                          text=True, timeout=600)
 
 
 def _meta(kind: str) -> dict:
@@ -73,27 +66,27 @@ def datasets(tmp_path_factory) -> tuple[Path, Path]:
     return root / "tr", root / "rank"
 
 
-def test_info_prints_counts_tasks_and_size(datasets):
+def test_info_prints_counts_tasks_and_size(fwm, datasets):
     tr, rank = datasets
-    proc = _fwm("data", "info", str(tr))
+    proc = fwm("data", "info", str(tr))
     assert proc.returncode == 0, proc.stderr
     out = proc.stdout
     assert "transitions dataset (schema 1)" in out and "env cubes, split train" in out
     assert "frames 8, transitions 6, episodes 2, shards 2" in out
     assert "/transition" in out and "stack4: 2 episodes, 6 transitions" in out
-    info = json.loads(_fwm("data", "info", str(tr), "--json").stdout)
+    info = json.loads(fwm("data", "info", str(tr), "--json").stdout)
     manifest = json.loads((tr / "manifest.json").read_text())
     total = sum(s["bytes"] for s in manifest["shards"])
     assert info["counts"] == manifest["counts"] and info["bytes"] == total
     assert info["bytes_per_transition"] == pytest.approx(total / 6)
     assert info["tasks"]["stack4"]["frames"] == 8
-    proc = _fwm("data", "info", str(rank))
+    proc = fwm("data", "info", str(rank))
     assert proc.returncode == 0, proc.stderr
     assert "examples 2 (3 candidate sequences of 3 actions)" in proc.stdout
 
 
 @pytest.mark.parametrize("damage", ["missing", "flip", "truncate", "no_manifest"])
-def test_info_rejects_missing_or_damaged_datasets(datasets, tmp_path, damage):
+def test_info_rejects_missing_or_damaged_datasets(fwm, datasets, tmp_path, damage):
     import shutil
 
     tr = tmp_path / "tr"
@@ -109,7 +102,7 @@ def test_info_rejects_missing_or_damaged_datasets(datasets, tmp_path, damage):
         shard.write_bytes(shard.read_bytes()[:-100])
     else:
         (tr / "manifest.json").unlink()
-    proc = _fwm("data", "info", str(tr))
+    proc = fwm("data", "info", str(tr))
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("fwm: error:"), proc.stderr
@@ -118,10 +111,10 @@ def test_info_rejects_missing_or_damaged_datasets(datasets, tmp_path, damage):
     assert needle in lines[0]
 
 
-def test_show_writes_pictures_of_transitions(datasets, tmp_path):
+def test_show_writes_pictures_of_transitions(fwm, datasets, tmp_path):
     tr, _ = datasets
     out = tmp_path / "png"
-    proc = _fwm("data", "show", str(tr), "--out", str(out), "--n", "4")
+    proc = fwm("data", "show", str(tr), "--out", str(out), "--n", "4")
     assert proc.returncode == 0, proc.stderr
     pngs = sorted(out.glob("transition_*.png"))
     assert len(pngs) == 4
@@ -130,11 +123,11 @@ def test_show_writes_pictures_of_transitions(datasets, tmp_path):
         img = cv2.imread(str(p))
         assert img is not None and img.shape[1] >= 2 * 90 * SCALE and img.std() > 10
     # Refuses a non-empty --out and bad sizes; draws ranking examples too.
-    proc = _fwm("data", "show", str(tr), "--out", str(out))
+    proc = fwm("data", "show", str(tr), "--out", str(out))
     assert proc.returncode == 2 and "exists" in proc.stderr
-    proc = _fwm("data", "show", str(tr), "--out", str(tmp_path / "x"), "--n", "0")
+    proc = fwm("data", "show", str(tr), "--out", str(tmp_path / "x"), "--n", "0")
     assert proc.returncode == 2 and "--n" in proc.stderr and not (tmp_path / "x").exists()
-    proc = _fwm("data", "show", str(datasets[1]), "--out", str(tmp_path / "r"), "--n", "5")
+    proc = fwm("data", "show", str(datasets[1]), "--out", str(tmp_path / "r"), "--n", "5")
     assert proc.returncode == 0, proc.stderr
     assert len(list((tmp_path / "r").glob("example_*.png"))) == 2
 

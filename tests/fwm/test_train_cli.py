@@ -14,14 +14,6 @@ import cv2
 import pytest
 import torch
 
-# The same datasets as tests/training/collected.py (reused when that ran in this session).
-COLLECT = {
-    "train": ("--env", "cubes", "--split", "train", "--policy", "data", "--transitions", "64",
-              "--worlds", "4"),
-    "ranking_zero_shot": ("--env", "cubes", "--split", "zero_shot", "--tasks", "wall",
-                          "--ranking", "--examples", "2", "--eps", "0.03", "0.06",
-                          "--candidates", "3", "--ranking-steps", "2", "--worlds", "2"),
-}
 SMALL = ("--ensemble", "2", "--epochs", "2", "--batch-size", "16", "--latent-dim", "8",
          "--hidden-dim", "32", "--heads-epochs", "1", "--val-fraction", "0.2")
 
@@ -33,22 +25,16 @@ def _fwm(*args: str, env: dict | None = None, timeout: float = 900,
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    base = tmp_path_factory.getbasetemp() / "collected"
-    out = {}
-    for name, args in COLLECT.items():
-        out[name] = base / name
-        resume = ("--resume",) if out[name].exists() else ()
-        proc = _fwm("collect", *args, "--out", str(out[name]), *resume)
-        assert proc.returncode == 0, proc.stderr[-2000:]
-    return out
+def data(train_set, ranking_set):
+    """The session's shared datasets (tests/conftest.py)."""
+    return {"train": train_set, "ranking_zero_shot": ranking_set}
 
 
 def _model_state(run, group):
     return torch.load(run / "checkpoints" / f"group_{group:03d}.pt", weights_only=True)
 
 
-def test_train_on_ray_with_a_killed_worker_then_evaluate_and_report(data, tmp_path):
+def test_train_on_ray_with_a_killed_worker_then_evaluate_and_report(fwm, data, tmp_path):
     run = tmp_path / "run"
     proc = _fwm("train", "--data", str(data["train"]), "--workers", "2", *SMALL,
                 "--out", str(run), env={"FWM_FAULT_EXIT": "1:1"})
@@ -71,17 +57,17 @@ def test_train_on_ray_with_a_killed_worker_then_evaluate_and_report(data, tmp_pa
     for m in (0, 1):
         assert list((run / "tensorboard" / f"member_{m:03d}").glob("events.out.tfevents.*"))
 
-    proc = _fwm("evaluate", str(run), "--data", *(str(p) for p in data.values()))
+    proc = fwm("evaluate", run, "--data", *data.values())
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "train: RMSE t=0" in proc.stdout and "zero_shot: Hits@1" in proc.stdout
     metrics = json.loads((run / "metrics.json").read_text())
     assert set(metrics["summary"]) == {"train", "zero_shot"}
     assert "hits_at_1" in metrics["summary"]["zero_shot"]
-    proc = _fwm("evaluate", str(run), "--data", str(data["train"]))
+    proc = fwm("evaluate", run, "--data", data["train"])
     assert proc.returncode == 2 and "--overwrite" in proc.stderr
 
     rep = tmp_path / "report"
-    proc = _fwm("report", str(run), "--out", str(rep))
+    proc = fwm("report", run, "--out", rep)
     assert proc.returncode == 0, proc.stderr[-3000:]
     table = (rep / "table.md").read_text()
     assert "| **FWM (ours)** |" in table and "Zero-Shot Hits@1 (%)" in table
@@ -96,7 +82,7 @@ def test_train_on_ray_with_a_killed_worker_then_evaluate_and_report(data, tmp_pa
         (("evaluate", str(tmp_path), "--data", str(data["train"])), "not a training run"),
         (("report", str(data["train"]), "--out", str(tmp_path / "r2")), "no metrics.json"),
     ]:
-        proc = _fwm(*args)
+        proc = fwm(*args)
         lines = proc.stderr.strip().splitlines()
         assert proc.returncode == 2 and len(lines) == 1 and needle in lines[0], proc.stderr
 
@@ -135,16 +121,16 @@ def test_ctrl_c_keeps_the_last_epoch_and_resume_finishes(data, tmp_path):
         (("--dtype", "float16"), "--dtype"),
     ],
 )
-def test_bad_training_input_gives_one_line_and_exit_code_2(data, tmp_path, args, needle):
+def test_bad_training_input_gives_one_line_and_exit_code_2(fwm, data, tmp_path, args, needle):
     out = tmp_path / "x"
-    proc = _fwm("train", "--data", str(data["train"]), "--out", str(out), *args)
+    proc = fwm("train", "--data", data["train"], "--out", out, *args)
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1 and needle in lines[0], proc.stderr
     assert not (out / "checkpoints").exists()
 
 
-def test_help_shows_each_default_from_the_config():
-    proc = _fwm("train", "--help")
+def test_help_shows_each_default_from_the_config(fwm):
+    proc = fwm("train", "--help")
     assert proc.returncode == 0
     text = " ".join(proc.stdout.split())
     for needle in ("training epochs (default 200)", "Adam learning rate (default 5e-05)",
@@ -153,10 +139,9 @@ def test_help_shows_each_default_from_the_config():
     assert "--inline" not in text
 
 
-def test_missing_data_and_nothing_to_resume(tmp_path):
-    for args, needle in [(("train", "--out", str(tmp_path / "a")), "data is required"),
-                         (("train", "--out", str(tmp_path / "b"), "--resume"),
-                          "nothing to resume")]:
-        proc = _fwm(*args)
+def test_missing_data_and_nothing_to_resume(fwm, tmp_path):
+    for args, needle in [(("train", "--out", tmp_path / "a"), "data is required"),
+                         (("train", "--out", tmp_path / "b", "--resume"), "nothing to resume")]:
+        proc = fwm(*args)
         lines = proc.stderr.strip().splitlines()
         assert proc.returncode == 2 and len(lines) == 1 and needle in lines[0], proc.stderr

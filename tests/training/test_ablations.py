@@ -2,7 +2,6 @@
 
 import pytest
 import torch
-from training_helpers import make_batch
 
 from training.ensemble import VectorizedEnsemble
 from training.model import build_model
@@ -20,7 +19,7 @@ ABLATIONS = {
 
 
 @pytest.mark.parametrize("name", list(ABLATIONS))
-def test_ablation_forward_backward(small_config, name):
+def test_ablation_forward_backward(small_config, name, make_batch):
     cfg = small_config.replace(**ABLATIONS[name])
     obs, act, nxt = make_batch(b=3, k=3)
     model = build_model(cfg, seed=0)
@@ -39,7 +38,7 @@ def test_ablation_forward_backward(small_config, name):
     loss2.sum().backward()
 
 
-def test_channel_selection(small_config):
+def test_channel_selection(small_config, make_batch):
     assert len(small_config.channels()) == 14
     assert small_config.replace(use_rgb=False).channels() == (3, 4, 5, 6, 10, 11, 12, 13)
     assert small_config.replace(use_coords=False).channels() == (0, 1, 2, 7, 8, 9)

@@ -2,7 +2,6 @@
 
 import pytest
 import torch
-from training_helpers import make_batch
 
 from training.ensemble import VectorizedEnsemble, member_batch_indices
 from training.loss import random_batch_perm
@@ -47,7 +46,7 @@ def test_from_members_roundtrip(small_config):
 
 
 @pytest.mark.parametrize("name", ["fwm", "bn3", "ae", "monolithic"])
-def test_vectorised_forward_and_loss_float32(small_config, name):
+def test_vectorised_forward_and_loss_float32(small_config, name, make_batch):
     cfg = _configs(small_config)[name]
     ens = VectorizedEnsemble(cfg, SEEDS)
     members = [build_model(cfg, s) for s in SEEDS]
@@ -64,7 +63,7 @@ def test_vectorised_forward_and_loss_float32(small_config, name):
 
 
 @pytest.mark.parametrize("name", ["fwm", "bn3", "ae", "monolithic"])
-def test_vectorised_training_equals_separate_members(small_config, name):
+def test_vectorised_training_equals_separate_members(small_config, name, make_batch):
     """Same seeds, same per-member batches and negatives, 3 Adam steps: same everything.
 
     Run in float64: Adam's first steps are ~lr·sign(g), so in float32 the rounding noise of
@@ -128,7 +127,7 @@ def test_member_batches_are_independent_and_reproducible():
     assert member_batch_indices(25, 10, [1], drop_last=False).shape == (1, 3, 10)
 
 
-def test_predict_next_10000_actions(small_config):
+def test_predict_next_10000_actions(small_config, make_batch):
     cfg = small_config
     ens = VectorizedEnsemble(cfg, [0, 1]).eval()
     obs, _, _ = make_batch(b=1, k=4)

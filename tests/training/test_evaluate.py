@@ -6,9 +6,9 @@ import math
 import cv2
 import pytest
 import torch
-from collected import collected
 
 from dataset.format import normalize_action, open_dataset
+from sim.config import ConfigError
 from training.checkpoint import load_ensemble
 from training.evaluate import EvaluateConfig, evaluate_run, position_metrics, ranking_metrics
 from training.report import aggregate, figure, markdown, report
@@ -18,16 +18,15 @@ SMALL = {"latent_dim": 8, "hidden_dim": 32, "head_hidden": 16}
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    base = tmp_path_factory.getbasetemp() / "collected"
-    return {name: collected(base, name) for name in ("train", "ranking_zero_shot")}
+def data(train_set, ranking_set):
+    return {"train": train_set, "ranking_zero_shot": ranking_set}
 
 
 @pytest.fixture(scope="module")
 def run(data, tmp_path_factory):
     out = tmp_path_factory.mktemp("eval") / "run"
     train(TrainConfig(data=str(data["train"]), out=str(out), ensemble=2, epochs=2,
-                      batch_size=16, heads_epochs=2, model=SMALL, inline=True, progress=False,
+                      batch_size=16, heads_epochs=2, model=SMALL, progress=False,
                       val_fraction=0.2))
     return out
 
@@ -110,7 +109,7 @@ def test_evaluate_run_writes_metrics_per_split(run, data):
     assert len(zero_shot["hits_at_1"]) == 2 and len(zero_shot["ensemble_hits_at_1"]) == 1
     assert set(zero_shot["hits_at_1_by_eps"]) == {"0.03", "0.06"}
     assert all(0 <= h <= 1 for h in zero_shot["hits_at_1"] + zero_shot["mrr"])
-    with pytest.raises(FileExistsError, match="--overwrite"):
+    with pytest.raises(ConfigError, match="--overwrite"):
         evaluate_run(cfg)
 
 

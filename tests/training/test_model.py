@@ -2,7 +2,6 @@
 
 import pytest
 import torch
-from training_helpers import make_batch
 
 from training.loss import MARGIN, SIGMA, contrastive_loss, energy, permute_batch
 from training.model import FWM, build_model, default_config
@@ -19,7 +18,7 @@ def test_default_config_matches_paper():
     assert LEARNING_RATE == 5e-5
 
 
-def test_shapes_default_model():
+def test_shapes_default_model(make_batch):
     model = build_model(default_config(), seed=0)
     obs, act, nxt = make_batch(b=2, k=3)
     z, z_pred = model(obs, act)
@@ -43,7 +42,7 @@ def test_seeded_build_is_deterministic_and_local():
 
 
 @pytest.mark.parametrize("train", [False, True])
-def test_encoder_permutation_equivariant(small_config, train):
+def test_encoder_permutation_equivariant(small_config, train, make_batch):
     model = build_model(small_config, seed=3).train(train)
     obs, _, _ = make_batch(b=3, k=5)
     perm = torch.tensor([3, 0, 4, 1, 2])
@@ -89,7 +88,7 @@ def test_gnn_matches_naive_edge_loop(small_config):
     torch.testing.assert_close(model.transition(z, a), out, rtol=1e-5, atol=1e-5)
 
 
-def test_independent_of_number_of_objects(small_config):
+def test_independent_of_number_of_objects(small_config, make_batch):
     model = build_model(small_config, seed=6).eval()
     obs8, act, _ = make_batch(b=2, k=8)
     z8, zp8 = model(obs8, act)
@@ -117,7 +116,7 @@ def test_contrastive_loss_definition():
 
 
 @pytest.mark.parametrize("loss", ["contrastive", "ae"])
-def test_loss_decreases_on_learnable_problem(small_config, loss):
+def test_loss_decreases_on_learnable_problem(small_config, loss, make_batch):
     """Next state = deterministic function of (state, action): a pick moves nothing, a place
     flips every object image. The loss must drop clearly within 50 Adam steps (FWM-AE less:
     its pixel reconstruction of white-noise images has a high floor)."""

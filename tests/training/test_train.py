@@ -8,7 +8,6 @@ import time
 
 import pytest
 import torch
-from collected import collected
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import training.train as train_module
@@ -39,11 +38,6 @@ SMALL = {"latent_dim": 8, "hidden_dim": 32, "head_hidden": 16}
 TIGHT64 = {"rtol": 1e-9, "atol": 1e-10}
 
 
-@pytest.fixture(scope="session")
-def train_data(tmp_path_factory):
-    return collected(tmp_path_factory.getbasetemp() / "collected", "train")
-
-
 def _cfg(data, out, **kw) -> TrainConfig:
     base = dict(data=str(data), out=str(out), ensemble=2, epochs=2, batch_size=16,
                 heads_epochs=1, model=SMALL, log_every=2, progress=False,
@@ -65,21 +59,21 @@ def _steps_per_epoch(data, cfg: TrainConfig) -> int:
 
 
 @pytest.fixture(scope="module")
-def trained_run(train_data, tmp_path_factory):
-    cfg = _cfg(train_data, tmp_path_factory.mktemp("run") / "run", heads_epochs=5)
+def trained_run(train_set, tmp_path_factory):
+    cfg = _cfg(train_set, tmp_path_factory.mktemp("run") / "run", heads_epochs=5)
     summary = train(cfg)
     return cfg, summary
 
 
-def test_vectorised_group_equals_separately_trained_members(train_data, tmp_path):
+def test_vectorised_group_equals_separately_trained_members(train_set, tmp_path):
     """Three members trained as one vectorised group end with the weights, Adam state,
     BatchNorm statistics, heads and held-out numbers of three separately trained ones."""
-    cfg = _cfg(train_data, tmp_path / "group", ensemble=3, dtype="float64")
+    cfg = _cfg(train_set, tmp_path / "group", ensemble=3, dtype="float64")
     group = train_group(cfg, 0, [0, 1, 2])
     assert group["seeds"] == [member_seed(0, m) for m in range(3)]
     vectorised = _group_members(cfg)
     for m in range(3):
-        single_cfg = _cfg(train_data, tmp_path / f"single{m}", ensemble=3, dtype="float64")
+        single_cfg = _cfg(train_set, tmp_path / f"single{m}", ensemble=3, dtype="float64")
         single = train_group(single_cfg, 0, [m])
         (ref,) = _group_members(single_cfg)
         got = vectorised[m].state_dict()
@@ -92,10 +86,10 @@ def test_vectorised_group_equals_separately_trained_members(train_data, tmp_path
                            vectorised[1].state_dict()["encoder.cnn.conv1.weight"])
 
 
-def test_interrupted_and_resumed_run_equals_uninterrupted(train_data, tmp_path, monkeypatch):
-    full_cfg = _cfg(train_data, tmp_path / "full", epochs=3)
+def test_interrupted_and_resumed_run_equals_uninterrupted(train_set, tmp_path, monkeypatch):
+    full_cfg = _cfg(train_set, tmp_path / "full", epochs=3, batch_size=8)
     train(full_cfg)
-    per_epoch = _steps_per_epoch(train_data, full_cfg)
+    per_epoch = _steps_per_epoch(train_set, full_cfg)
     assert per_epoch >= 3 and full_cfg.log_every == 2
     real_step, calls = train_module.train_step, [0]
 
@@ -106,7 +100,7 @@ def test_interrupted_and_resumed_run_equals_uninterrupted(train_data, tmp_path, 
         return real_step(*args, **kwargs)
 
     monkeypatch.setattr(train_module, "train_step", ctrl_c_mid_epoch_2)
-    part = train(_cfg(train_data, tmp_path / "part", epochs=3))
+    part = train(_cfg(train_set, tmp_path / "part", epochs=3, batch_size=8))
     assert part["interrupted"]
     assert load_checkpoint(group_checkpoint_path(tmp_path / "part", 0))["epoch"] == 1
     monkeypatch.setattr(train_module, "train_step", real_step)
@@ -131,10 +125,10 @@ def test_interrupted_and_resumed_run_equals_uninterrupted(train_data, tmp_path, 
         assert steps == ref
 
 
-def test_more_epochs_after_a_finished_run_equal_a_longer_run(train_data, tmp_path):
+def test_more_epochs_after_a_finished_run_equal_a_longer_run(train_set, tmp_path):
     """Resuming a finished run with more epochs retrains the heads afterwards from scratch."""
-    train(_cfg(train_data, tmp_path / "long", epochs=2, ensemble=1))
-    train(_cfg(train_data, tmp_path / "short", epochs=1, ensemble=1))
+    train(_cfg(train_set, tmp_path / "long", epochs=2, ensemble=1))
+    train(_cfg(train_set, tmp_path / "short", epochs=1, ensemble=1))
     train(resume_config(tmp_path / "short", epochs=2, progress=False))
     a = load_checkpoint(group_checkpoint_path(tmp_path / "long", 0))
     b = load_checkpoint(group_checkpoint_path(tmp_path / "short", 0))
@@ -196,10 +190,10 @@ def test_run_outputs_and_whole_ensemble_loading(trained_run):
         (run / "config.json").write_text(json.dumps(config))
 
 
-def test_heads_learn_positions_on_the_frozen_model(trained_run, train_data):
+def test_heads_learn_positions_on_the_frozen_model(trained_run, train_set):
     cfg, summary = trained_run
     ens, _ = load_ensemble(cfg.out)
-    frames = open_dataset(train_data).load_frames()
+    frames = open_dataset(train_set).load_frames()
     trained = position_metrics(ens, frames)
     untrained = copy.deepcopy(ens)
     fresh = VectorizedEnsemble(ens.config, ens.seeds)  # the heads as initialised
@@ -236,23 +230,23 @@ def test_another_configuration_is_refused(trained_run):
     (dict(model={"latent_dim": 0}), "latent_dim must be >= 1"),
     (dict(device="tpu"), "unknown device 'tpu'"),
 ])
-def test_unusable_settings_are_refused_before_any_work(train_data, tmp_path, kw, needle):
-    cfg = dataclasses.replace(_cfg(train_data, tmp_path / "big"), **kw)
+def test_unusable_settings_are_refused_before_any_work(train_set, tmp_path, kw, needle):
+    cfg = dataclasses.replace(_cfg(train_set, tmp_path / "big"), **kw)
     with pytest.raises(ConfigError, match=needle):
         train(cfg)
     assert not (tmp_path / "big").exists()
 
 
-def test_a_non_empty_out_is_kept_without_overwrite(train_data, tmp_path):
+def test_a_non_empty_out_is_kept_without_overwrite(train_set, tmp_path):
     (tmp_path / "old").mkdir()
     (tmp_path / "old" / "keep.txt").write_text("mine")
     with pytest.raises(ConfigError, match="not empty"):
-        train(_cfg(train_data, tmp_path / "old"))
+        train(_cfg(train_set, tmp_path / "old"))
     assert [p.name for p in (tmp_path / "old").iterdir()] == ["keep.txt"]
 
 
-def test_held_out_episodes_and_groups(train_data):
-    ep = dataset_episode_of_transition(open_dataset(train_data))
+def test_held_out_episodes_and_groups(train_set):
+    ep = dataset_episode_of_transition(open_dataset(train_set))
     tr, val = split_transitions(ep, 0.2, seed=0)
     assert len(tr) + len(val) == len(ep) and len(val) > 0
     assert not set(ep[tr].tolist()) & set(ep[val].tolist())  # whole episodes

@@ -59,7 +59,8 @@ def init_ray(cfg: RayConfig) -> dict:
         os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
         if address is None:
             _enable_token_auth()
-            ctx = ray.init(num_cpus=cfg.num_cpus, num_gpus=cfg.num_gpus,
+            # "local": a new cluster even where a `ray start` one is recorded in /tmp/ray
+            ctx = ray.init(address="local", num_cpus=cfg.num_cpus, num_gpus=cfg.num_gpus,
                            include_dashboard=cfg.dashboard, dashboard_host=LOCALHOST, **common)
         else:
             if cfg.num_cpus is not None or cfg.num_gpus is not None:

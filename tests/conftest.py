@@ -26,6 +26,22 @@ RECORDED_ROOT = "/tmp/fx"
 """The output root of the recorded commands, replaced by a session directory here."""
 
 
+SHARED = "recorded"
+"""The ``xdist_group`` of every test reading the shared datasets."""
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Units of work for ``pytest -n 2 --dist loadgroup`` (pyproject.toml): each test file is one
+    unit, so that its module fixtures are made once, except that every test reading the shared
+    datasets joins the one unit :data:`SHARED`, whose worker collects them once. That unit, the
+    longest, is handed out first."""
+    for item in items:
+        shared = "recorded_data" in item.fixturenames
+        item.add_marker(pytest.mark.xdist_group(
+            SHARED if shared else str(item.path.relative_to(config.rootpath))))
+    items.sort(key=lambda item: "recorded_data" not in item.fixturenames)
+
+
 @dataclass(frozen=True)
 class CliResult:
     """What one ``fwm`` command left: its exit code and the text it wrote."""

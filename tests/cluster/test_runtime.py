@@ -58,3 +58,25 @@ def test_dashboard_listens_on_localhost_and_wants_the_token():
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["url"].startswith("127.0.0.1:")
     assert out["anonymous"] == 401 and out["token"] == 200
+
+
+def test_embedded_cluster_is_new_even_where_another_is_recorded():
+    """``ray.init()`` without an address joins the cluster last recorded in /tmp/ray (what a
+    ``ray start`` or a test cluster leaves); an embedded one must not."""
+    script = textwrap.dedent("""
+        import json
+        from ray.cluster_utils import Cluster
+        from cluster.runtime import RayConfig, init_ray, shutdown_ray
+
+        other = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+        try:
+            info = init_ray(RayConfig(num_cpus=2))
+            print(json.dumps(dict(cpus=info["resources"]["CPU"], embedded=info["embedded"])))
+            shutdown_ray()
+        finally:
+            other.shutdown()
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=180, cwd=Path(__file__).parents[2])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert json.loads(proc.stdout.strip().splitlines()[-1]) == {"cpus": 2.0, "embedded": True}

@@ -1,5 +1,5 @@
-"""``fwm collect`` end to end: usage errors, a killed collection resumed, Ray workers on an
-embedded cluster and on a two-node cluster joined by address."""
+"""``fwm collect`` end to end: usage errors, Ray workers on an embedded cluster, a killed inline
+collection resumed, a two-node cluster joined by address, all making the same shards."""
 
 from __future__ import annotations
 
@@ -16,8 +16,9 @@ import pytest
 from dataset.format import open_dataset
 
 EVAL_SET = ("--env", "shapes", "--split", "zero_shot", "--tasks", "1b1r", "--policy", "optimal",
-            "--episodes", "3", "--shard-episodes", "1", "--worlds", "2", "--seed", "5")
-"""Three one-episode shards of a two-action task: the cheapest real collection."""
+            "--episodes", "2", "--shard-episodes", "1", "--worlds", "2", "--seed", "5")
+"""Two one-episode shards of a two-action task: the cheapest real collection with a shard to
+interrupt and one job for each of two workers."""
 
 
 def _fwm(*args: str, timeout: int = 900) -> subprocess.CompletedProcess:
@@ -45,10 +46,15 @@ def _collect_until_a_shard_is_written(out: Path) -> subprocess.Popen:
 
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory) -> Path:
+    """EVAL_SET collected in one go by two Ray workers on an embedded cluster: the reference
+    that the inline, the resumed and the joined-cluster runs must match shard for shard."""
     out = tmp_path_factory.mktemp("collect") / "full"
-    proc = _fwm("collect", *EVAL_SET, "--out", str(out))
+    proc = _fwm("collect", *EVAL_SET, "--workers", "2", "--out", str(out))
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "3 episodes" in proc.stdout
+    assert "2 episodes" in proc.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["run"]["inline"] is False and summary["run"]["devices"] == ["cpu", "cpu"]
+    assert summary["run"]["cluster"]["embedded"] is True
     return out
 
 
@@ -80,7 +86,7 @@ def test_existing_dataset_is_kept_unless_overwrite_or_resume(fwm, uninterrupted)
     assert _shards(uninterrupted) == before
     done = fwm("collect", *EVAL_SET, "--out", uninterrupted, "--resume")
     assert done.returncode == 0, done.stderr[-2000:]
-    assert json.loads((uninterrupted / "summary.json").read_text())["shards"]["skipped"] == 3
+    assert json.loads((uninterrupted / "summary.json").read_text())["shards"]["skipped"] == 2
 
 
 def test_killed_collection_resumes_to_the_same_dataset(uninterrupted, tmp_path):
@@ -88,25 +94,15 @@ def test_killed_collection_resumes_to_the_same_dataset(uninterrupted, tmp_path):
     proc = _collect_until_a_shard_is_written(out)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    assert 1 <= len(_shards(out)) < 3
+    assert len(_shards(out)) == 1
     resumed = _fwm("collect", *EVAL_SET, "--out", str(out), "--resume")
     assert resumed.returncode == 0, resumed.stderr[-3000:]
-    assert _shards(out) == _shards(uninterrupted)
+    assert _shards(out) == _shards(uninterrupted)  # inline here, on Ray there
     a, b = open_dataset(out), open_dataset(uninterrupted)
     assert a.manifest["counts"] == b.manifest["counts"]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["shards"]["skipped"] + summary["shards"]["this_run"] == 3
-
-
-def test_two_ray_workers_make_the_same_shards(uninterrupted, tmp_path):
-    out = tmp_path / "ray"
-    proc = _fwm("collect", *EVAL_SET, "--workers", "2", "--out", str(out))
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["run"]["inline"] is False and summary["run"]["devices"] == ["cpu", "cpu"]
-    assert summary["run"]["cluster"]["embedded"] is True
-    assert open_dataset(out).manifest["counts"] == open_dataset(uninterrupted).manifest["counts"]
-    assert _shards(out) == _shards(uninterrupted)
+    assert summary["run"]["inline"] is True
+    assert summary["shards"]["skipped"] + summary["shards"]["this_run"] == 2
 
 
 def test_a_two_node_cluster_joined_by_address_makes_the_same_shards(uninterrupted, tmp_path):

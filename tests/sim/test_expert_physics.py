@@ -41,11 +41,13 @@ def test_optimal_expert_solves_every_cubes_task():
     assert all(solved.values()), solved
 
 
+@pytest.mark.slow
 def test_optimal_expert_solves_shapes_tasks():
     solved = _run_tasks("shapes", seed=12)
     assert sum(solved.values()) >= 15, solved
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [5])
 def test_cubes_data_policy_never_reaches_a_zero_shot_goal(seed: int):
     task = TASKS["cubes"]["stack4"]

@@ -12,6 +12,7 @@
 #   bash benchmarks/gpu_plan_session.sh wait-train      # wait for train-bg, copy its summary
 #   bash benchmarks/gpu_plan_session.sh sweep           # δ grid search on stack4 (trained run)
 #   bash benchmarks/gpu_plan_session.sh table3          # trained ensemble: 20 / 10 / 1, L²
+#   bash benchmarks/gpu_plan_session.sh solver          # issue 10: solver settings sweep
 # Several stages may be given in one call: bash benchmarks/gpu_plan_session.sh train-bg oracle-cubes
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD:${PYTHONPATH:-} PYTHONUNBUFFERED=1 FWM_PROGRESS=1
@@ -39,7 +40,7 @@ for stage in "${@:-throughput}"; do
   case $stage in
     throughput)
       python benchmarks/plan_throughput.py --device $DEV --members 1 5 20 --objects 6 8 \
-        --grid ${GRID:=100} --compile fp32 bf16 --repeats 5 --out "$OUT/plan_throughput.json" \
+        --grid ${GRID:=100} --compile bf16 --repeats 5 --out "$OUT/plan_throughput.json" \
         2>&1 | tee -a "$OUT/session.log" ;;
     train-bg)
       rm -f $D/train.done
@@ -64,8 +65,14 @@ for stage in "${@:-throughput}"; do
         loop trained_m$m --model $D/run --env cubes --episodes ${PLAN_EPISODES:=100} \
           --worlds ${PLAN_EPISODES} --grid ${GRID:=100} --members $m
       done
-      [ -n "${L2:-1}" ] && loop trained_l2 --model $D/run --env cubes \
+      [ -n "${L2-1}" ] && loop trained_l2 --model $D/run --env cubes \
         --episodes ${PLAN_EPISODES} --worlds ${PLAN_EPISODES} --grid ${GRID} --heuristic l2 ;;
+    solver)  # issue 10: solver variants, speed + carry slip + expert success (SOLVER_TASKS="": speed only)
+      python benchmarks/solver_sweep.py --device $DEV --variants ${VARIANTS:-committed fast} \
+        --nworld ${SOLVER_NWORLD-4096 8192} --slip-worlds ${SLIP_WORLDS:-256} \
+        --tasks ${SOLVER_TASKS-cubes:stack4 cubes:stairs cubes:wall shapes:2b2b2r shapes:1l2b2r} \
+        --episodes ${SOLVER_EPISODES:-100} --out "$OUT/${SOLVER_OUT:-solver_sweep}.json" 2>&1 \
+        | grep -v '^Module ' | tee -a "$OUT/session.log" ;;
     *) log "unknown stage $stage"; exit 2 ;;
   esac
 done

@@ -25,7 +25,7 @@ import torch
 import warp as wp
 
 from sim import ik
-from sim.blocks import BLOCK_SPECS, WORKSPACE_X, WORKSPACE_Y, block_sizes
+from sim.blocks import BLOCK_SPECS, WORKSPACE_CENTER, WORKSPACE_X, WORKSPACE_Y, block_sizes
 from sim.physics import OVERFLOW_UNSTABLE, make_physics, resolve_backend
 from sim.scene import (
     ARM_KP,
@@ -34,6 +34,7 @@ from sim.scene import (
     HOME_QPOS,
     TOOL_OFFSET,
     SceneConfig,
+    SolverConfig,
     build_model,
 )
 from sim.tasks import quat_to_mat
@@ -95,14 +96,17 @@ class EnvConfig:
     nconmax: int = 64
     """Contacts per world. Measured peak in Shapes with all 8 blocks stacked and a grasp: see
     benchmarks/RESULTS.md; overflowing worlds are flagged unstable, never used silently."""
-    njmax: int = 320
-    """Constraint rows per world (elliptic contacts take up to 6 rows each)."""
+    njmax: int = 448
+    """Constraint rows per world: a pyramidal contact of condim 4 takes 6 rows (elliptic: 4);
+    measured peak 301 in Shapes with the default solver (benchmarks/RESULTS.md)."""
     schedule: Schedule = field(default_factory=Schedule)
     backend: str = "auto"
     """Physics backend (:mod:`sim.physics`): ``warp`` (MJWarp, any device), ``mujoco`` (plain
     MuJoCo on a thread pool, CPU only) or ``auto`` (``mujoco`` on the CPU, ``warp`` on CUDA)."""
     threads: int | None = None
     """Threads of the ``mujoco`` backend (None: every CPU of this process)."""
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    """MuJoCo solver options (cone, impratio, iterations, noslip)."""
 
 
 def default_config() -> EnvConfig:
@@ -166,7 +170,7 @@ class BatchedEnv:
         self.device = wp.get_device(config.device)
         self.torch_device = torch.device("cuda", self.device.ordinal) if self.device.is_cuda \
             else torch.device("cpu")
-        self.scene_config = SceneConfig(env=config.env, colors=config.colors)
+        self.scene_config = SceneConfig(env=config.env, colors=config.colors, solver=config.solver)
         self.mj_model, self.index = build_model(self.scene_config)
         self.kinds = self.index.kinds
         self.nobj = len(self.kinds)
@@ -348,9 +352,11 @@ class BatchedEnv:
         xy = np.asarray(xy, dtype=np.float64)
         if xy.shape != (self.nworld, 2):
             raise ValueError(f"xy must have shape ({self.nworld}, 2), got {xy.shape}")
-        if not np.isfinite(xy).all():
-            raise ValueError("xy contains NaN or inf")
         active = np.ones(self.nworld, bool) if active is None else np.asarray(active, bool)
+        if not np.isfinite(xy[active]).all():
+            raise ValueError("xy contains NaN or inf")
+        # An inactive world does nothing; its xy may come from a state that went unstable.
+        xy = np.where(np.isfinite(xy), xy, np.asarray(WORKSPACE_CENTER[:2]))
         was_place = self.held.any(axis=1)
         held_obj = np.where(was_place, self.held.argmax(axis=1), -1)
 

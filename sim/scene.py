@@ -75,6 +75,34 @@ class CameraConfig:
     fovy: float = 42.0
 
 
+CONES = {"elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC, "pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL}
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """MuJoCo solver options of the scene (``MjModel.opt``); both physics backends read them.
+
+    Chosen by measurement (``benchmarks/solver_sweep.py``, tables in ``benchmarks/RESULTS.md``):
+    pyramidal friction cones, impratio 1, 5 Newton and 5 line-search iterations and no noslip
+    pass run MJWarp 5.5x faster on an H100 than the earlier elliptic / 10 / 20 / 20 / 4, with
+    every task's optimal expert still at 98-100 % over 100 episodes and carried blocks slipping
+    less (95th percentile 2.8 mm against 3.8 mm). Elliptic cones at impratio 10 with 5
+    iterations and no noslip diverge (NaN); a shorter primitive schedule fails Shapes towers.
+    """
+
+    cone: str = "pyramidal"
+    impratio: float = 1.0
+    iterations: int = 5
+    ls_iterations: int = 5
+    noslip_iterations: int = 0
+
+    def __post_init__(self) -> None:
+        if self.cone not in CONES:
+            raise ValueError(f"unknown cone {self.cone!r}; choose one of {sorted(CONES)}")
+        if min(self.iterations, self.ls_iterations) < 1 or self.noslip_iterations < 0:
+            raise ValueError("solver iterations must be >= 1 and noslip_iterations >= 0")
+
+
 @dataclass
 class SceneConfig:
     """What the compiled scene contains."""
@@ -83,6 +111,7 @@ class SceneConfig:
     colors: str = "single"
     """'single' (one colour for all blocks, as in the paper) or 'distinct' (one per object)."""
     timestep: float = 0.002
+    solver: SolverConfig = field(default_factory=SolverConfig)
     image_size: int = 90
     cameras: tuple[CameraConfig, ...] = field(
         default_factory=lambda: (
@@ -205,11 +234,12 @@ def build_spec(config: SceneConfig) -> mujoco.MjSpec:
     spec.compiler.degree = False
     opt = spec.option
     opt.timestep = config.timestep
-    opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
-    opt.impratio = 10.0
-    opt.iterations = 20
-    opt.ls_iterations = 20
-    opt.noslip_iterations = 4
+    solver = config.solver
+    opt.cone = CONES[solver.cone]
+    opt.impratio = solver.impratio
+    opt.iterations = solver.iterations
+    opt.ls_iterations = solver.ls_iterations
+    opt.noslip_iterations = solver.noslip_iterations
     opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.visual.global_.offwidth = max(640, config.image_size)
     spec.visual.global_.offheight = max(480, config.image_size)

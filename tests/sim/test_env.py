@@ -114,6 +114,19 @@ def test_unreachable_target_fails_cleanly(env: BatchedEnv):
     np.testing.assert_allclose(pos1[0], pos0[0], atol=2e-3)
 
 
+def test_an_inactive_world_may_be_given_nan(env: BatchedEnv):
+    """A world whose episode ended (e.g. its state went unstable) is inactive; the xy a policy
+    computes for it from NaN poses must not stop the other worlds."""
+    env.reset()
+    pos0, _ = env.object_poses()
+    xy = np.array([[np.nan, np.nan], [0.5, 0.0]])
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(xy)
+    result = env.step(xy, active=np.array([False, True]))
+    assert not result.ik_failed.any() and not result.unstable.any()
+    np.testing.assert_allclose(env.object_poses()[0][0], pos0[0], atol=2e-3)
+
+
 def test_bad_inputs_raise(env: BatchedEnv):
     with pytest.raises(ValueError, match="shape"):
         env.step(np.zeros((3, 2)))

@@ -1,0 +1,206 @@
+"""Solver-settings sweep (issue 10): speed against the physical acceptance criteria.
+
+For every variant of ``--variants`` (a :class:`sim.scene.SolverConfig` and a
+:class:`sim.env.Schedule` of steps per primitive phase: named below, or
+``name=cone,impratio,iterations,ls_iterations,noslip``), in one run on one device and physics
+backend (``--backend``: MJWarp, or plain MuJoCo on the CPU's threads):
+
+- **speed**: world-steps/s of real pick primitives at each ``--nworld`` (median of
+  ``--primitives`` after a warm-up primitive, as ``sim_throughput.py``);
+- **carry slip**: ``--slip-worlds`` worlds each pick a block and place it 12 cm away; the
+  held block's position in the tool frame is compared between the end of the pick (lifted)
+  and the last step before the fingers open (after the carry): max and 95th percentile [mm],
+  and the share of worlds still holding it;
+- **settle**: the largest block speed at the end of every primitive of the expert runs [m/s];
+- **expert**: the optimal expert's success on ``--tasks`` (``--episodes`` each, one batch of
+  worlds per task), unstable worlds counted.
+
+Prints a table and writes JSON after every variant.
+
+    python benchmarks/solver_sweep.py --device cuda --nworld 4096 --episodes 100 --out s.json
+    python benchmarks/solver_sweep.py --device cpu --nworld 4 --episodes 2 --slip-worlds 2 \
+        --tasks cubes:stack4 --variants committed fast --out s.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, replace
+
+import mujoco
+import numpy as np
+import warp as wp
+
+from sim.blocks import WORKSPACE_CENTER
+from sim.env import BatchedEnv, EnvConfig, Schedule
+from sim.runner import EpisodeRunner
+from sim.scene import SolverConfig
+from sim.tasks import get_task, tasks_for
+
+SHORT = Schedule(approach=100, descend=50, grip=30, lift=50, retreat=100, settle=30)
+"""360 physics steps per primitive instead of 480."""
+FAST = SolverConfig()
+"""The default since issue 10: pyramidal, impratio 1, 5 / 5 iterations, no noslip."""
+BEFORE = SolverConfig(cone="elliptic", impratio=10.0, iterations=20, ls_iterations=20,
+                      noslip_iterations=4)
+"""The settings before issue 10 (named ``committed`` in the results of 2026-12-15)."""
+VARIANTS = {
+    "committed": (BEFORE, Schedule()),
+    "noslip0": (replace(BEFORE, noslip_iterations=0), Schedule()),
+    "noslip0_it5": (replace(BEFORE, iterations=5, ls_iterations=5, noslip_iterations=0),
+                    Schedule()),
+    "fast": (FAST, Schedule()),
+    "pyr_it10": (replace(FAST, iterations=10, ls_iterations=10), Schedule()),
+    "ell_imp1_it5": (replace(FAST, cone="elliptic"), Schedule()),
+    "fast_short": (FAST, SHORT),
+}
+"""Named variants: the committed settings, the issue's probe variants, a shorter schedule."""
+
+DEFAULT_TASKS = ("cubes:stack4", "cubes:stairs", "cubes:wall", "shapes:2b2b2r",
+                 "shapes:1l2b2r")
+
+
+def parse_variant(text: str) -> tuple[str, SolverConfig, Schedule]:
+    """A named variant, or ``name=cone,impratio,iterations,ls_iterations,noslip`` (with the
+    committed schedule)."""
+    if "=" not in text:
+        if text not in VARIANTS:
+            raise SystemExit(f"unknown variant {text!r}; choose one of {', '.join(VARIANTS)}")
+        return (text, *VARIANTS[text])
+    name, spec = text.split("=", 1)
+    cone, imp, it, ls, ns = spec.split(",")
+    return name, SolverConfig(cone, float(imp), int(it), int(ls), int(ns)), Schedule()
+
+
+def make_env(args: argparse.Namespace, variant: tuple, nworld: int, env: str = "cubes",
+             seed: int = 0) -> BatchedEnv:
+    """A batch of ``nworld`` worlds with the variant's solver options and schedule."""
+    _, solver, schedule = variant
+    return BatchedEnv(EnvConfig(env=env, nworld=nworld, device=args.device, seed=seed,
+                                backend=args.backend, solver=solver, schedule=schedule))
+
+
+def speed(args: argparse.Namespace, variant: tuple, nworld: int) -> dict:
+    """World-steps/s of pick primitives at ``nworld`` worlds."""
+    env = make_env(args, variant, nworld)
+    t0 = time.perf_counter()
+    env.step(env.object_poses()[0][:, 0, :2])
+    warmup = time.perf_counter() - t0
+    times = []
+    for k in range(args.primitives):
+        xy = env.object_poses()[0][:, (k + 1) % env.nobj, :2]
+        t0 = time.perf_counter()
+        env.step(xy)
+        times.append(time.perf_counter() - t0)
+    sec = float(np.median(times))
+    return dict(nworld=nworld, warmup_s=warmup, seconds_per_primitive=sec,
+                world_steps_per_s=nworld * env.config.schedule.total / sec,
+                unstable=int(env.unstable_count))
+
+
+def _in_tool_frame(model: mujoco.MjModel, qpos: np.ndarray, site: int, body: int) -> np.ndarray:
+    """Position of ``body`` in the frame of ``site`` for one qpos row."""
+    data = mujoco.MjData(model)
+    data.qpos[:] = qpos
+    mujoco.mj_kinematics(model, data)
+    rot = data.site_xmat[site].reshape(3, 3)
+    return rot.T @ (data.xpos[body] - data.site_xpos[site])
+
+
+def carry_slip(args: argparse.Namespace, variant: tuple, nworld: int) -> dict:
+    """Pick block 0, carry it 12 cm, and measure how far it moved in the tool frame."""
+    env = make_env(args, variant, nworld)
+    pos = env.object_poses()[0]
+    env.start_recording()
+    env.step(pos[:, 0, :2])
+    pick = env.stop_recording()
+    held = env.held[:, 0].copy()
+    target = pos[:, 0, :2].copy()
+    target[:, 1] -= np.sign(target[:, 1] - WORKSPACE_CENTER[1]) * 0.12  # towards the far side
+    env.start_recording()
+    env.step(target)
+    place = env.stop_recording()
+    before_open = sum(env.config.schedule.segments()[:2]) - 1
+    site, body = env.index.tcp_site, env.index.obj_body[0]
+    slip = np.array([np.linalg.norm(
+        _in_tool_frame(env.mj_model, place[before_open, w], site, body)
+        - _in_tool_frame(env.mj_model, pick[-1, w], site, body)) for w in np.flatnonzero(held)])
+    return dict(worlds=nworld, picked=int(held.sum()),
+                slip_max_mm=float(1e3 * slip.max()) if slip.size else None,
+                slip_p95_mm=float(1e3 * np.percentile(slip, 95)) if slip.size else None)
+
+
+def expert(args: argparse.Namespace, variant: tuple, env_name: str, task_name: str) -> dict:
+    """Optimal-expert success of one task, and the largest speed of a block not held after a
+    primitive (the settle phase must leave blocks at rest)."""
+    episodes = args.episodes
+    env = make_env(args, variant, min(episodes, args.max_worlds), env_name, args.seed)
+    task = get_task(env_name, task_name)
+    runner = EpisodeRunner.with_experts(env, [task], "optimal", seed=args.seed,
+                                        episodes=episodes)
+    dofs = (env.index.obj_qvel[:, None] + np.arange(3)[None]).reshape(-1)
+    success = unstable = 0
+    settle = 0.0
+    while runner.active.any():
+        moving = runner.active.copy()
+        report = runner.step()
+        speed_ = np.linalg.norm(env.qvel.cpu().numpy()[:, dofs].reshape(env.nworld, -1, 3), axis=-1)
+        resting = (moving & ~report.unstable)[:, None] & ~env.held  # held blocks ride the arm
+        if resting.any():
+            settle = max(settle, float(speed_[resting].max()))
+        success += int(report.success[report.done].sum())
+        unstable += int(report.unstable.sum())
+    return dict(env=env_name, task=task_name, episodes=episodes, success_rate=success / episodes,
+                unstable=unstable, settle_max_speed=settle, constraint_usage=env.peak_usage())
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--backend", default="auto", choices=("auto", "warp", "mujoco"))
+    p.add_argument("--max-worlds", type=int, default=1024, help="worlds of one expert batch")
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    p.add_argument("--nworld", type=int, nargs="*", default=[4096], help="none: skip speed")
+    p.add_argument("--primitives", type=int, default=3)
+    p.add_argument("--slip-worlds", type=int, default=256, help="0: skip the slip test")
+    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS),
+                   help="env:task ..., or 'all' (the 21 tasks of both envs and splits)")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="solver_sweep.json")
+    args = p.parse_args()
+    wp.config.log_level = wp.LOG_WARNING
+    if args.tasks == ["all"]:
+        args.tasks = [f"{e}:{t.name}" for e in ("cubes", "shapes")
+                      for split in ("train", "zero_shot") for t in tasks_for(e, split)]
+    rows = []
+    for text in args.variants:
+        variant = parse_variant(text)
+        t0 = time.perf_counter()
+        row = dict(variant=variant[0], solver=asdict(variant[1]), schedule=asdict(variant[2]),
+                   speed=[speed(args, variant, n) for n in args.nworld],
+                   slip=carry_slip(args, variant, args.slip_worlds) if args.slip_worlds else {},
+                   expert=[expert(args, variant, *t.split(":")) for t in args.tasks])
+        row["wall_s"] = time.perf_counter() - t0
+        rows.append(row)
+        print_row(row, flush=True)
+        with open(args.out, "w") as f:
+            json.dump(dict(device=args.device, backend=args.backend, args=vars(args), rows=rows),
+                      f, indent=2)
+
+
+def print_row(row: dict, flush: bool = False) -> None:
+    """One variant: speed per nworld, slip, and expert success per task."""
+    sp = " ".join(f"{s['nworld']}w {s['world_steps_per_s'] / 1e6:.2f}M" for s in row["speed"])
+    sl = row["slip"] or dict(slip_max_mm=None, slip_p95_mm=None, picked=0, worlds=0)
+    ex = " ".join(f"{e['task']} {e['success_rate']:.0%}/u{e['unstable']}"
+                  f"/v{1e3 * e['settle_max_speed']:.1f}" for e in row["expert"])
+    print(f"{row['variant']:14s} | {sp} | slip max {sl['slip_max_mm'] or 0:.2f} "
+          f"p95 {sl['slip_p95_mm'] or 0:.2f} mm, held {sl['picked']}/{sl['worlds']} | "
+          f"success/unstable/settle mm/s: {ex} | {row['wall_s']:.0f} s", flush=flush)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,30 @@
+"""The scene's solver options: one dataclass, checked once, applied to the compiled model."""
+
+import mujoco
+import pytest
+
+from sim.scene import SceneConfig, SolverConfig, build_model
+
+
+def test_default_solver_is_the_measured_one():
+    model, _ = build_model(SceneConfig())
+    assert model.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
+    assert (model.opt.impratio, model.opt.iterations, model.opt.ls_iterations,
+            model.opt.noslip_iterations) == (1.0, 5, 5, 0)
+
+
+def test_solver_options_reach_the_model():
+    solver = SolverConfig(cone="elliptic", impratio=10.0, iterations=20, ls_iterations=21,
+                          noslip_iterations=4)
+    model, _ = build_model(SceneConfig(env="shapes", solver=solver))
+    assert model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
+    assert (model.opt.impratio, model.opt.iterations, model.opt.ls_iterations,
+            model.opt.noslip_iterations) == (10.0, 20, 21, 4)
+
+
+@pytest.mark.parametrize("kw, match", [(dict(cone="round"), "unknown cone"),
+                                       (dict(iterations=0), "iterations"),
+                                       (dict(noslip_iterations=-1), "noslip")])
+def test_bad_solver_options_are_refused(kw, match):
+    with pytest.raises(ValueError, match=match):
+        SolverConfig(**kw)

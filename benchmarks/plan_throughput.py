@@ -195,17 +195,29 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     torch.manual_seed(0)
     torch._dynamo.config.cache_size_limit = 64  # one graph per (K, M, chunk shape) compiled
-    rows = [bench_decisions(args, device, k, m) for k in args.objects for m in args.members]
+    rows: list[dict] = []
+    for k in args.objects:
+        for m in args.members:
+            rows.append(bench_decisions(args, device, k, m))
+            print(json.dumps(rows[-1]), flush=True)
+            write_results(args, device, rows, [])  # partial results survive a killed run
     matching = [bench_matching(args, device, k) for k in (6, 8)]
     print_table(rows, matching)
-    if args.out:
-        info = {"device": torch.cuda.get_device_name(device) if device.type == "cuda"
-                else platform.processor() or platform.machine(),
-                "torch": torch.__version__, "threads": torch.get_num_threads(),
-                "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}}
-        args.out.write_text(json.dumps({"info": info, "decisions": rows, "matching": matching},
-                                       indent=2))
+    write_results(args, device, rows, matching)
     return 0
+
+
+def write_results(args: argparse.Namespace, device: torch.device, rows: list[dict],
+                  matching: list[dict]) -> None:
+    """Write the rows measured so far to ``--out`` (when given) as JSON."""
+    if not args.out:
+        return
+    info = {"device": torch.cuda.get_device_name(device) if device.type == "cuda"
+            else platform.processor() or platform.machine(),
+            "torch": torch.__version__, "threads": torch.get_num_threads(),
+            "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}}
+    args.out.write_text(json.dumps({"info": info, "decisions": rows, "matching": matching},
+                                   indent=2))
 
 
 if __name__ == "__main__":

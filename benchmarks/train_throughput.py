@@ -33,6 +33,7 @@ import torch
 from training.ensemble import VectorizedEnsemble, member_batch_indices
 from training.model import default_config
 from training.optim import make_optimizer
+from training.precision import PRECISIONS, arithmetic
 from training.train import member_batch, train_step
 
 PAPER_MEMBERS, PAPER_EPOCHS, PAPER_TRANSITIONS = 20, 200, 200_000
@@ -73,8 +74,9 @@ def batch_source(args: argparse.Namespace, device: torch.device,
 
 
 def time_steps(ens: VectorizedEnsemble, get_batch: Callable, pool: int, batch_size: int,
-               steps: int, warmup: int, device: torch.device) -> float:
-    """Seconds for ``steps`` training steps of ``ens`` (after ``warmup`` untimed steps)."""
+               steps: int, warmup: int, device: torch.device, precision: str = "fp32") -> float:
+    """Seconds for ``steps`` training steps of ``ens`` (after ``warmup`` untimed steps) in
+    ``precision``."""
     opt = make_optimizer(ens)
     seeds = ens.seeds
     idx = member_batch_indices(pool, batch_size, seeds, epoch=0)
@@ -85,7 +87,8 @@ def time_steps(ens: VectorizedEnsemble, get_batch: Callable, pool: int, batch_si
         t0 = time.perf_counter()
         batch = get_batch(idx[:, i % idx.shape[1]])
         perm = torch.stack([torch.randperm(batch_size, generator=g) for g in gens]).to(device)
-        train_step(ens, opt, batch, perm)
+        with arithmetic(precision, device):
+            train_step(ens, opt, batch, perm)
         _sync(device)
         if i >= warmup:
             elapsed += time.perf_counter() - t0
@@ -104,6 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hidden-dim", type=int, default=512)
     p.add_argument("--data", help="transitions dataset to draw batches from (else random)")
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
+    p.add_argument("--precisions", nargs="+", default=["fp32"], choices=PRECISIONS,
+                   help="vectorised step timed in each (sequential: fp32 only)")
     p.add_argument("--out", help="JSON results file")
     args = p.parse_args(argv)
     if args.threads:
@@ -116,10 +121,13 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for m in args.members:
         seeds = list(range(m))
-        ens = VectorizedEnsemble(cfg, seeds).to(device)
-        vec = time_steps(ens, get_batch, pool, args.batch_size, args.batches, args.warmup,
-                         device)
-        del ens
+        vec_by = {}
+        for precision in args.precisions:
+            ens = VectorizedEnsemble(cfg, seeds).to(device)
+            vec_by[precision] = time_steps(ens, get_batch, pool, args.batch_size, args.batches,
+                                           args.warmup, device, precision)
+            del ens
+        vec = vec_by[args.precisions[0]]
         seq = 0.0
         for s in seeds:
             one = VectorizedEnsemble(cfg, [s]).to(device)
@@ -129,9 +137,11 @@ def main(argv: list[str] | None = None) -> int:
         samples = m * args.batches * args.batch_size
         rows.append({"members": m, "vectorised_s": vec, "sequential_s": seq,
                      "vectorised_samples_per_s": samples / vec,
-                     "sequential_samples_per_s": samples / seq, "speedup": seq / vec})
-        print(f"  M={m}: vectorised {samples / vec:,.0f}/s, sequential {samples / seq:,.0f}/s",
-              file=sys.stderr, flush=True)
+                     "sequential_samples_per_s": samples / seq, "speedup": seq / vec,
+                     **{f"vectorised_{p}_samples_per_s": samples / t for p, t in vec_by.items()}})
+        print(f"  M={m}: vectorised " + ", ".join(f"{p} {samples / t:,.0f}/s"
+                                                  for p, t in vec_by.items())
+              + f"; sequential {samples / seq:,.0f}/s", file=sys.stderr, flush=True)
     ref = max(rows, key=lambda r: r["members"])
     work = PAPER_MEMBERS * PAPER_EPOCHS * PAPER_TRANSITIONS
     extrapolation = {

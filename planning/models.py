@@ -11,9 +11,8 @@ normalises them the way training did (:func:`dataset.format.normalize_action`).
 
 from __future__ import annotations
 
-import contextlib
 import copy
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -23,8 +22,10 @@ from dataset.format import normalize_action
 from sim.config import ConfigError
 from training.checkpoint import CheckpointError, load_ensemble
 from training.ensemble import VectorizedEnsemble
+from training.precision import PRECISIONS as TRAIN_PRECISIONS
+from training.precision import arithmetic
 
-PRECISIONS = ("fp32", "tf32", "bf16-autocast", "bf16")
+PRECISIONS = (*TRAIN_PRECISIONS, "bf16")
 """Arithmetic of the candidate transitions: plain float32; float32 with TF32 matmuls; bf16
 autocast (matmuls in bf16, LayerNorm in float32); a bf16 copy of the transition weights (every
 op in bf16, half the memory traffic of the edge activations)."""
@@ -49,17 +50,6 @@ class PlanningModel(Protocol):
 
     def bytes_per_prediction(self, num_objects: int) -> int:
         """Working memory of one (member, candidate) prediction, for chunking."""
-
-
-@contextlib.contextmanager
-def _tf32(enabled: bool) -> Iterator[None]:
-    """Temporarily set TF32 for CUDA matmuls (a global torch flag)."""
-    old = torch.backends.cuda.matmul.allow_tf32
-    torch.backends.cuda.matmul.allow_tf32 = enabled
-    try:
-        yield
-    finally:
-        torch.backends.cuda.matmul.allow_tf32 = old
 
 
 def select_members(ensemble: VectorizedEnsemble,
@@ -139,9 +129,7 @@ class EnsembleModel:
         a = normalize_action(actions.to(z.dtype)).unsqueeze(0).expand(self.members, -1, -1)
         if self.precision == "bf16":
             return self._transition(z.to(torch.bfloat16), a.to(torch.bfloat16)).float()
-        autocast = torch.autocast(self.device.type, dtype=torch.bfloat16,
-                                  enabled=self.precision == "bf16-autocast")
-        with autocast, _tf32(self.precision == "tf32"):
+        with arithmetic(self.precision, self.device):
             return self._transition(z, a).float()
 
     @torch.no_grad()

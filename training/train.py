@@ -97,6 +97,7 @@ from training.metrics import squared_position_error
 from training.model import ModelConfig
 from training.model import default_config as default_model_config
 from training.optim import LEARNING_RATE, make_optimizer
+from training.precision import PRECISIONS, arithmetic
 
 ABLATIONS: dict[str, dict[str, Any]] = {
     "fwm": {},
@@ -167,6 +168,10 @@ class TrainConfig:
     log_every: int = option(50, help="optimiser steps between TensorBoard scalars")
     dtype: str = option("float32", help="float64 for exact comparisons",
                         choices=("float32", "float64"))
+    precision: str = option("fp32", choices=PRECISIONS,
+                            help="arithmetic of the training step: fp32; tf32 (TF32 matmuls and "
+                                 "convolutions on CUDA); bf16-autocast (see "
+                                 "training/precision.py)")
     max_retries: int = option(3, help="re-runs of a group whose Ray worker died", cli=False)
     resume: bool = option(False, help="continue the run in --out (options left out are the "
                           "run's)")
@@ -194,6 +199,8 @@ def validate(cfg: TrainConfig) -> None:
     require(cfg.lr > 0 and cfg.heads_lr > 0, f"lr must be > 0, got {cfg.lr}, {cfg.heads_lr}")
     require(0 <= cfg.val_fraction < 1, f"val_fraction must be in [0, 1), got {cfg.val_fraction}")
     require(not (cfg.resume and cfg.overwrite), "resume and overwrite exclude each other")
+    require(cfg.precision == "fp32" or cfg.dtype == "float32",
+            f"precision {cfg.precision} needs dtype float32, not {cfg.dtype}")
     require(bool(cfg.data), "data is required: the transitions dataset to train on")
     known = {f.name for f in dataclasses.fields(ModelConfig)}
     unknown = sorted(set(cfg.model) - known)
@@ -383,10 +390,16 @@ def evaluate_transitions(ens: VectorizedEnsemble, frames: Frames, idx: torch.Ten
 
 
 def train_step(ens: VectorizedEnsemble, opt: torch.optim.Optimizer, batch: TransitionBatch,
-               perm: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+               perm: torch.Tensor, precision: str = "fp32",
+               ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """One optimiser step of every member: ``batch`` fields ``(M, B, ...)``, negatives' batch
-    permutations ``perm (M, B)``. Returns the detached per-member losses and loss terms."""
-    loss, terms = ens.loss(batch.obs, batch.action, batch.next_obs, perm=perm)
+    permutations ``perm (M, B)``, forward pass in ``precision``
+    (:data:`training.precision.PRECISIONS`). Returns the detached per-member losses and loss
+    terms."""
+    with arithmetic(precision, batch.obs.device):
+        loss, terms = ens.loss(batch.obs, batch.action, batch.next_obs, perm=perm)
+    if precision != "fp32":  # the loss in float32 whatever autocast computed it in
+        loss, terms = loss.float(), {k: v.float() for k, v in terms.items()}
     opt.zero_grad(set_to_none=True)
     loss.sum().backward()
     opt.step()
@@ -526,7 +539,7 @@ def contrastive_epoch(g: GroupRun) -> None:
     for b in range(g.n_batches):
         batch = member_batch(g.frames, g.train_t[idx[:, b]], g.dtype)
         perm = torch.stack([torch.randperm(bsz, generator=n) for n in negatives])
-        loss, terms = train_step(g.ens, g.opt, batch, perm.to(batch.obs.device))
+        loss, terms = train_step(g.ens, g.opt, batch, perm.to(batch.obs.device), cfg.precision)
         g.step += 1
         g.samples += bsz * members
         for k, v in {"total": loss, **terms}.items():

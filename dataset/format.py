@@ -22,8 +22,8 @@ interrupted run leaves a valid dataset of the shards completed so far and resume
 
 **"transitions" shards** hold episodes that never span shards (its frames are consecutive and
 in step order); each world's last episode of a shard may be cut at the shard's transition budget
-(:func:`dataset.transitions.cuts_at_budget`), the others are whole. Per frame (F frames in the shard, K objects, S = crop_size,
-H = image_size):
+(:func:`dataset.transitions.cuts_at_budget`), the others are whole. Per frame (F frames in the
+shard, K objects, S = crop_size, H = image_size):
 
 =================  =======  ==================  ============================================
 key                dtype    shape               meaning

@@ -169,9 +169,7 @@ class TrainConfig:
     dtype: str = option("float32", help="float64 for exact comparisons",
                         choices=("float32", "float64"))
     precision: str = option("fp32", choices=PRECISIONS,
-                            help="arithmetic of the training step: fp32; tf32 (TF32 matmuls and "
-                                 "convolutions on CUDA); bf16-autocast (see "
-                                 "training/precision.py)")
+                            help="arithmetic of the training step (training/precision.py)")
     max_retries: int = option(3, help="re-runs of a group whose Ray worker died", cli=False)
     resume: bool = option(False, help="continue the run in --out (options left out are the "
                           "run's)")

@@ -7,16 +7,19 @@ The config, its validation and the shard jobs are in :mod:`dataset.jobs`; a job 
 fills a transitions shard (:mod:`dataset.transitions`: episodes of the data, optimal or random
 policy; training, evaluation sets) or a ranking shard (:mod:`dataset.ranking`). The driver
 (:func:`run_collection`, through :mod:`cluster.driver`) writes shards through
-:class:`dataset.format.DatasetWriter` as jobs finish, so an interrupted collection keeps every
-finished shard and ``resume`` runs only the missing ones.
+:class:`dataset.format.DatasetWriter` as jobs finish, on a background thread
+(:class:`ShardWriter`) so the next shard's simulation never waits on compression; an
+interrupted collection keeps every finished shard and ``resume`` runs only the missing ones.
 """
 
 from __future__ import annotations
 
 import json
+import threading
 import time
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import asdict, fields
 from pathlib import Path
@@ -50,6 +53,9 @@ JOB_TORCH_THREADS = 1
 tensor work is many small ops (boxes, crops, IK). Measured inline on the 2-core machine, two
 threads made the crops 3-6x slower while other jobs ran and saved nothing when idle (0.38 s
 against 0.40 s per 200-transition shard). Shard bytes do not depend on it (tested)."""
+
+WRITE_QUEUE = 2
+"""Finished shards that may wait for the writer thread before the driver waits (memory bound)."""
 
 _WORKER_STATE: dict[tuple, tuple[BatchedEnv, FactoredObserver]] = {}
 """Per-process simulator cache: a worker keeps its worlds (and compiled kernels) between jobs."""
@@ -111,6 +117,40 @@ def _collect_shard(job: ShardJob, spec: WorkerSpec) -> dict:
     seconds = dict(timer.seconds)
     seconds["other"] = time.perf_counter() - start - sum(seconds.values())
     return dict(index=job.index, arrays=arrays, count=count, stats=stats, seconds=seconds)
+
+
+class ShardWriter:
+    """Runs ``write(result)`` for finished shards on one background thread, in arrival order.
+
+    :meth:`submit` returns at once unless :data:`WRITE_QUEUE` shards already wait (then it
+    waits for one to be written); an error of an earlier write is raised by the next
+    :meth:`submit` or by :meth:`close`, which waits for every submitted shard (also after
+    Ctrl-C, so each finished shard is kept).
+    """
+
+    def __init__(self, write: Callable[[dict], object]) -> None:
+        self._write = write
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="fwm-shard-writer")
+        self._slots = threading.BoundedSemaphore(WRITE_QUEUE)
+        self._futures: list[Future] = []
+
+    def submit(self, result: dict) -> None:
+        """Queue one finished shard's result for writing."""
+        self._raise_failed()
+        self._slots.acquire()
+        future = self._pool.submit(self._write, result)
+        future.add_done_callback(lambda _f: self._slots.release())
+        self._futures.append(future)
+
+    def close(self) -> None:
+        """Wait for every queued shard; raise the first write error, if any."""
+        self._pool.shutdown(wait=True)
+        self._raise_failed()
+
+    def _raise_failed(self) -> None:
+        for f in self._futures:
+            if f.done() and f.exception() is not None:
+                raise f.exception()
 
 
 def dataset_meta(cfg: CollectConfig) -> dict:
@@ -175,7 +215,7 @@ def run_collection(cfg: CollectConfig, progress: bool = True) -> dict:
     write_s = [0.0]
     written: list[dict] = []
 
-    def write(_i: int, result: dict) -> dict:
+    def write(result: dict) -> None:  # on the writer thread, one shard at a time
         t0 = time.perf_counter()
         entry = writer.write_shard(result["index"], result["arrays"])
         write_s[0] += time.perf_counter() - t0
@@ -184,17 +224,19 @@ def run_collection(cfg: CollectConfig, progress: bool = True) -> dict:
         for k, v in result["seconds"].items():
             totals[f"seconds_{k}"] += v
         written.append(dict(entry, stats=result["stats"], seconds=result["seconds"]))
-        return written[-1]
 
+    background = ShardWriter(write)
     start = time.perf_counter()
     interrupted = False
     try:
         run_jobs(collect_shard, jobs, plan, desc=f"collect {cfg.env}/{cfg.split}",
-                 on_result=write, progress=lambda r: r["count"],
-                 total=sum(j.target for j in jobs), progress_unit=cfg.unit[:-1],
-                 show_progress=progress)
+                 on_result=lambda _i, result: background.submit(result),
+                 progress=lambda r: r["count"], total=sum(j.target for j in jobs),
+                 progress_unit=cfg.unit[:-1], show_progress=progress)
     except KeyboardInterrupt:
         interrupted = True
+    finally:
+        background.close()
     wall = time.perf_counter() - start
     summary = _summary(cfg, meta, writer.manifest, written, totals, write_s[0], wall, plan,
                        skipped=len(done), interrupted=interrupted)
@@ -202,4 +244,5 @@ def run_collection(cfg: CollectConfig, progress: bool = True) -> dict:
     return summary
 
 
-__all__ = ["CollectConfig", "collect_shard", "dataset_meta", "run_collection", "simulator"]
+__all__ = ["WRITE_QUEUE", "CollectConfig", "ShardWriter", "collect_shard", "dataset_meta",
+           "run_collection", "simulator"]

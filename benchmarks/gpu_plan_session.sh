@@ -28,7 +28,8 @@ train_pipeline() {  # collect, then train; its log is /tmp/fwm-plan/train.log
     --worlds ${COLLECT_WORLDS:=8192} --device $DEV --out $D/train --resume 2>&1 | tail -3
   echo "[$(date +%T)] collected"
   fwm train --data $D/train --ensemble ${MEMBERS:=20} --epochs ${EPOCHS:=10} \
-    --lr ${LR:=5e-4} --batch-size ${BATCH:=256} --device $DEV --out $D/run $([ -f $D/run/config.json ] && echo --resume) \
+    --lr ${LR:=5e-4} --batch-size ${BATCH:=256} --precision ${PRECISION:=fp32} --device $DEV \
+    --out $D/run $([ -f $D/run/config.json ] && echo --resume) \
     2>&1 | tail -3
   echo "[$(date +%T)] trained"
   touch $D/train.done
@@ -44,7 +45,7 @@ for stage in "${@:-throughput}"; do
         2>&1 | tee -a "$OUT/session.log" ;;
     train-bg)
       rm -f $D/train.done
-      ( export -f train_pipeline fwm; export D DEV TRANSITIONS COLLECT_WORLDS MEMBERS EPOCHS LR BATCH
+      ( export -f train_pipeline fwm; export D DEV TRANSITIONS COLLECT_WORLDS MEMBERS EPOCHS LR BATCH PRECISION
         setsid nohup bash -c train_pipeline >$D/train.log 2>&1 & ) ;;
     oracle-cubes)
       loop oracle_cubes --model oracle --env cubes --episodes ${CUBES_EPISODES:=100} \

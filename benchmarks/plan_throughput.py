@@ -1,15 +1,19 @@
 """Planning throughput: one decision over a G x G action grid with M members and K objects.
 
 For every K of ``--objects`` and M of ``--members`` (a random-initialised default
-:class:`training.ensemble.VectorizedEnsemble`, no checkpoint needed; one world) this times,
-median of ``--repeats`` after one warm-up:
+:class:`training.ensemble.VectorizedEnsemble`, no checkpoint needed, or the first M members of
+a finished training run ``--run``; one world) this times, median of ``--repeats`` after one
+warm-up:
 
 - **predict_next**: today's ``VectorizedEnsemble.predict_next`` for all G² candidates (model
   only, its own chunking; the issue's starting point);
 - **decide <precision>**: a full :func:`planning.search.decide` (encode, all candidates for all
   members in chunks, Algorithm 1 with exact matching, argmin), per precision of
   ``--precisions`` (:data:`planning.models.PRECISIONS`), plus ``--compile`` variants; each
-  reports how often its argmin agrees with fp32 over ``--agree-worlds`` random worlds;
+  reports how often its argmin agrees with fp32, and the fp32 regret of its choice
+  (:func:`regret`), over ``--agree-worlds`` worlds (random
+  observations, or frames of the dataset ``--data``: observation and goal two random frames;
+  K is then the dataset's);
 - **loop**: the straightforward baseline in the same run: M one-member models, one decide each,
   the mean of their grids and its argmin.
 
@@ -38,8 +42,9 @@ from scipy.optimize import linear_sum_assignment
 
 from dataset.format import normalize_action
 from planning.matching import min_cost_assignment
-from planning.models import PRECISIONS, EnsembleModel
+from planning.models import PRECISIONS, EnsembleModel, select_members
 from planning.search import SearchConfig, action_grid, decide, encode_goal, pairs_per_chunk
+from training.checkpoint import load_ensemble
 from training.ensemble import VectorizedEnsemble
 from training.model import default_config
 
@@ -71,6 +76,26 @@ def _inputs(k: int, worlds: int, device: torch.device, seed: int):
     return obs, goal
 
 
+def _ensemble(args: argparse.Namespace, m: int, device: torch.device) -> VectorizedEnsemble:
+    """M members: a random-initialised default ensemble, or the first M of ``--run``."""
+    if not args.run:
+        return VectorizedEnsemble(default_config(), seeds=list(range(m))).to(device).eval()
+    ens, _ = load_ensemble(args.run, device=str(device), require_done=True)
+    return select_members(ens, m).eval()
+
+
+def _agree_inputs(args: argparse.Namespace, k: int, device: torch.device, seed: int):
+    """Observations and goals of the agreement worlds: random, or dataset frames."""
+    if not args.data:
+        return _inputs(k, args.agree_worlds, device, seed)
+    from dataset.format import open_dataset
+
+    frames = open_dataset(args.data, verify=False).load_frames(device)
+    idx = torch.randint(frames.crops.shape[0], (2, args.agree_worlds),
+                        generator=torch.Generator().manual_seed(seed))
+    return frames.observations(idx[0].to(device)), frames.observations(idx[1].to(device))
+
+
 def _decide_fn(model: EnsembleModel, obs, goal_obs, cfg: SearchConfig):
     goal = encode_goal(model, goal_obs)
     holding = torch.zeros(obs.shape[0], dtype=torch.bool, device=obs.device)
@@ -97,11 +122,20 @@ def _peak_per_1k(device: torch.device, fn: Callable[[], object], pairs: int) -> 
     return (torch.cuda.max_memory_allocated(device) - base) / (pairs / 1000)
 
 
+def regret(values: torch.Tensor, choice: torch.Tensor) -> float:
+    """Mean over worlds of the fp32 heuristic of ``choice`` above the fp32 minimum, as a share
+    of each world's range of values over the grid (0: as good as fp32's own choice; ties
+    between equally good candidates cost nothing)."""
+    lo, hi = values.min(1).values, values.max(1).values
+    chosen = values.gather(1, choice[:, None])[:, 0]
+    return float(((chosen - lo) / (hi - lo).clamp_min(1e-12)).mean())
+
+
 def bench_decisions(args, device: torch.device, k: int, m: int) -> dict:
-    ens = VectorizedEnsemble(default_config(), seeds=list(range(m))).to(device).eval()
+    ens = _ensemble(args, m, device)
     cfg = SearchConfig(grid=args.grid, memory_budget=args.memory_budget)
     obs, goal_obs = _inputs(k, 1, device, seed=k)
-    agree_obs, agree_goal = _inputs(k, args.agree_worlds, device, seed=100 + k)
+    agree_obs, agree_goal = _agree_inputs(args, k, device, seed=100 + k)
     n = args.grid**2
     row = {"objects": k, "members": m, "candidates": n}
     z = ens.encode(obs[None].expand(m, *obs.shape))[:, 0]
@@ -109,15 +143,18 @@ def bench_decisions(args, device: torch.device, k: int, m: int) -> dict:
                                        torch.zeros(n, 1, device=device)], 1))
     row["predict_next_ms"], _ = timed(lambda: ens.predict_next(z, acts), device, args.repeats)
     variants = [(p, False) for p in args.precisions] + [(p, True) for p in args.compile]
-    ref_choice = None
+    keep = SearchConfig(grid=cfg.grid, heuristic=cfg.heuristic,
+                        memory_budget=cfg.memory_budget, keep_grid=True)
+    ref = None
     for precision, comp in variants:
         name = precision + ("+compile" if comp else "")
         model = EnsembleModel(ens, DELTA, precision=precision, compile=comp)
         row[f"decide_{name}_ms"], _ = timed(_decide_fn(model, obs, goal_obs, cfg), device,
                                             args.repeats)
-        choice = _decide_fn(model, agree_obs, agree_goal, cfg)().index
-        ref_choice = choice if ref_choice is None else ref_choice
-        row[f"agree_{name}"] = float((choice == ref_choice).float().mean())
+        got = _decide_fn(model, agree_obs, agree_goal, keep)()
+        ref = got if ref is None else ref
+        row[f"agree_{name}"] = float((got.index == ref.index).float().mean())
+        row[f"regret_{name}"] = regret(ref.grid_values, got.index)
         if precision == "fp32" and not comp:
             chunk = min(n, pairs_per_chunk(model, k, k, ens.config.latent_dim, cfg.memory_budget))
             row["chunk_pairs"] = chunk
@@ -158,10 +195,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--matching-problems", type=int, default=200_000)
     p.add_argument("--scipy-problems", type=int, default=2000)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--run", default=None, help="a finished training run (default: random model)")
+    p.add_argument("--data", default=None, help="dataset whose frames the agreement worlds use")
     p.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     args = p.parse_args(argv)
     if args.memory_budget is None:
         args.memory_budget = 2**34 if args.device == "cuda" else 2**30
+    if args.data:
+        from dataset.format import open_dataset
+
+        args.objects = [open_dataset(args.data, verify=False).nobj]
     if "fp32" not in args.precisions:
         args.precisions = ["fp32", *args.precisions]  # the reference for argmin agreement
     return args
@@ -175,6 +218,9 @@ def print_table(rows: list[dict], matching: list[dict]) -> None:
     agree = [k for k in rows[0] if k.startswith("agree_")]
     print("argmin agreement with fp32: " + ", ".join(
         f"{k[6:]} {np.mean([r[k] for r in rows]):.2f}" for k in agree))
+    regrets = [k for k in rows[0] if k.startswith("regret_")]
+    print("regret (fp32 value of the choice above fp32's best, share of the grid's range): "
+          + ", ".join(f"{k[7:]} {np.mean([r[k] for r in rows]):.4f}" for k in regrets))
     for r in rows:
         if r.get("peak_bytes_per_1k") is not None:
             print(f"K={r['objects']} M={r['members']}: peak {r['peak_bytes_per_1k'] / 2**20:.1f} "

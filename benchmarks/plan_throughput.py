@@ -40,7 +40,7 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from dataset.format import normalize_action
+from dataset.format import normalize_action, open_dataset
 from planning.matching import min_cost_assignment
 from planning.models import PRECISIONS, EnsembleModel, select_members
 from planning.search import SearchConfig, action_grid, decide, encode_goal, pairs_per_chunk
@@ -88,8 +88,6 @@ def _agree_inputs(args: argparse.Namespace, k: int, device: torch.device, seed: 
     """Observations and goals of the agreement worlds: random, or dataset frames."""
     if not args.data:
         return _inputs(k, args.agree_worlds, device, seed)
-    from dataset.format import open_dataset
-
     frames = open_dataset(args.data, verify=False).load_frames(device)
     idx = torch.randint(frames.crops.shape[0], (2, args.agree_worlds),
                         generator=torch.Generator().manual_seed(seed))
@@ -202,8 +200,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.memory_budget is None:
         args.memory_budget = 2**34 if args.device == "cuda" else 2**30
     if args.data:
-        from dataset.format import open_dataset
-
         args.objects = [open_dataset(args.data, verify=False).nobj]
     if "fp32" not in args.precisions:
         args.precisions = ["fp32", *args.precisions]  # the reference for argmin agreement

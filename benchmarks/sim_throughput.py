@@ -34,27 +34,25 @@ from sim.env import BatchedEnv, EnvConfig
 from sim.physics import default_threads
 
 
-def bench_env(nworld: int, device: str, backend: str, primitives: int,
-              threads: int | None = None) -> dict:
-    """Time ``primitives`` pick primitives in ``nworld`` worlds of ``backend`` (after a
-    warm-up primitive that compiles kernels and captures the CUDA graph)."""
-    env = BatchedEnv(EnvConfig(env="cubes", nworld=nworld, device=device, seed=0,
-                               backend=backend, threads=threads))
-    pos, _ = env.object_poses()
-    env.step(pos[:, 0, :2])
+def bench_env(config: EnvConfig, primitives: int) -> dict:
+    """Time ``primitives`` pick primitives in the worlds of ``config`` (after a warm-up
+    primitive that compiles kernels and captures the CUDA graph, timed as ``warmup_s``)."""
+    env = BatchedEnv(config)
+    t0 = time.perf_counter()
+    env.step(env.object_poses()[0][:, 0, :2])
+    warmup = time.perf_counter() - t0
     times = []
     for k in range(primitives):
-        pos, _ = env.object_poses()
-        xy = pos[:, (k + 1) % env.nobj, :2]
+        xy = env.object_poses()[0][:, (k + 1) % env.nobj, :2]
         t0 = time.perf_counter()
         env.step(xy)
         times.append(time.perf_counter() - t0)
-    steps = env.config.schedule.total
+    steps, nworld = env.config.schedule.total, env.nworld
     sec = float(np.median(times))
-    out = dict(nworld=nworld, seconds_per_primitive=sec, primitives_per_s=nworld / sec,
-               world_steps_per_s=nworld * steps / sec, physics_steps_per_primitive=steps,
-               unstable=env.unstable_count)
-    if backend == "mujoco":
+    out = dict(nworld=nworld, warmup_s=warmup, seconds_per_primitive=sec,
+               primitives_per_s=nworld / sec, world_steps_per_s=nworld * steps / sec,
+               physics_steps_per_primitive=steps, unstable=env.unstable_count)
+    if env.backend == "mujoco":
         out["threads"] = env.physics.threads
     return out
 
@@ -118,13 +116,16 @@ def main() -> None:
         row: dict = {}
         info["rows"].append(row)
         if "mjwarp" in args.columns:
-            row["mjwarp"] = bench_env(n, args.device, "warp", args.primitives)
+            row["mjwarp"] = bench_env(EnvConfig(nworld=n, device=args.device, backend="warp"),
+                                      args.primitives)
             print(_line(f"MJWarp({args.device})", n, row["mjwarp"]), flush=True)
             _write(args.out, info)
         if n > args.mujoco_max_nworld:
             continue
         if "mujoco_backend" in args.columns:
-            row["mujoco_backend"] = bench_env(n, "cpu", "mujoco", args.primitives, threads)
+            row["mujoco_backend"] = bench_env(
+                EnvConfig(nworld=n, device="cpu", backend="mujoco", threads=threads),
+                args.primitives)
             print(_line(f"mujoco backend (x{threads})", n, row["mujoco_backend"]), flush=True)
         if "mujoco" in args.columns:
             row["mujoco"] = bench_rollout(n, args.primitives, threads)

@@ -6,7 +6,7 @@ For every variant of ``--variants`` (a :class:`sim.scene.SolverConfig` and a
 backend (``--backend``: MJWarp, or plain MuJoCo on the CPU's threads):
 
 - **speed**: world-steps/s of real pick primitives at each ``--nworld`` (median of
-  ``--primitives`` after a warm-up primitive, as ``sim_throughput.py``);
+  ``--primitives`` after a warm-up primitive: ``sim_throughput.bench_env``);
 - **carry slip**: ``--slip-worlds`` worlds each pick a block and place it 12 cm away; the
   held block's position in the tool frame is compared between the end of the pick (lifted)
   and the last step before the fingers open (after the carry): max and 95th percentile [mm],
@@ -32,6 +32,7 @@ from dataclasses import asdict, replace
 import mujoco
 import numpy as np
 import warp as wp
+from sim_throughput import bench_env  # this folder's script, on sys.path when run
 
 from sim.blocks import WORKSPACE_CENTER
 from sim.env import BatchedEnv, EnvConfig, Schedule
@@ -74,30 +75,12 @@ def parse_variant(text: str) -> tuple[str, SolverConfig, Schedule]:
     return name, SolverConfig(cone, float(imp), int(it), int(ls), int(ns)), Schedule()
 
 
-def make_env(args: argparse.Namespace, variant: tuple, nworld: int, env: str = "cubes",
-             seed: int = 0) -> BatchedEnv:
-    """A batch of ``nworld`` worlds with the variant's solver options and schedule."""
+def env_config(args: argparse.Namespace, variant: tuple, nworld: int, env: str = "cubes",
+               seed: int = 0) -> EnvConfig:
+    """``nworld`` worlds with the variant's solver options and schedule."""
     _, solver, schedule = variant
-    return BatchedEnv(EnvConfig(env=env, nworld=nworld, device=args.device, seed=seed,
-                                backend=args.backend, solver=solver, schedule=schedule))
-
-
-def speed(args: argparse.Namespace, variant: tuple, nworld: int) -> dict:
-    """World-steps/s of pick primitives at ``nworld`` worlds."""
-    env = make_env(args, variant, nworld)
-    t0 = time.perf_counter()
-    env.step(env.object_poses()[0][:, 0, :2])
-    warmup = time.perf_counter() - t0
-    times = []
-    for k in range(args.primitives):
-        xy = env.object_poses()[0][:, (k + 1) % env.nobj, :2]
-        t0 = time.perf_counter()
-        env.step(xy)
-        times.append(time.perf_counter() - t0)
-    sec = float(np.median(times))
-    return dict(nworld=nworld, warmup_s=warmup, seconds_per_primitive=sec,
-                world_steps_per_s=nworld * env.config.schedule.total / sec,
-                unstable=int(env.unstable_count))
+    return EnvConfig(env=env, nworld=nworld, device=args.device, seed=seed,
+                     backend=args.backend, solver=solver, schedule=schedule)
 
 
 def _in_tool_frame(model: mujoco.MjModel, qpos: np.ndarray, site: int, body: int) -> np.ndarray:
@@ -111,7 +94,7 @@ def _in_tool_frame(model: mujoco.MjModel, qpos: np.ndarray, site: int, body: int
 
 def carry_slip(args: argparse.Namespace, variant: tuple, nworld: int) -> dict:
     """Pick block 0, carry it 12 cm, and measure how far it moved in the tool frame."""
-    env = make_env(args, variant, nworld)
+    env = BatchedEnv(env_config(args, variant, nworld))
     pos = env.object_poses()[0]
     env.start_recording()
     env.step(pos[:, 0, :2])
@@ -136,7 +119,8 @@ def expert(args: argparse.Namespace, variant: tuple, env_name: str, task_name: s
     """Optimal-expert success of one task, and the largest speed of a block not held after a
     primitive (the settle phase must leave blocks at rest)."""
     episodes = args.episodes
-    env = make_env(args, variant, min(episodes, args.max_worlds), env_name, args.seed)
+    env = BatchedEnv(env_config(args, variant, min(episodes, args.max_worlds), env_name,
+                                args.seed))
     task = get_task(env_name, task_name)
     runner = EpisodeRunner.with_experts(env, [task], "optimal", seed=args.seed,
                                         episodes=episodes)
@@ -180,7 +164,8 @@ def main() -> None:
         variant = parse_variant(text)
         t0 = time.perf_counter()
         row = dict(variant=variant[0], solver=asdict(variant[1]), schedule=asdict(variant[2]),
-                   speed=[speed(args, variant, n) for n in args.nworld],
+                   speed=[bench_env(env_config(args, variant, n), args.primitives)
+                          for n in args.nworld],
                    slip=carry_slip(args, variant, args.slip_worlds) if args.slip_worlds else {},
                    expert=[expert(args, variant, *t.split(":")) for t in args.tasks])
         row["wall_s"] = time.perf_counter() - t0

@@ -148,9 +148,11 @@ class ShardWriter:
         self._raise_failed()
 
     def _raise_failed(self) -> None:
-        for f in self._futures:
-            if f.done() and f.exception() is not None:
-                raise f.exception()
+        done = [f for f in self._futures if f.done()]
+        failed = [f for f in done if f.exception() is not None]
+        self._futures = [f for f in self._futures if f not in done or f in failed]
+        if failed:
+            raise failed[0].exception()
 
 
 def dataset_meta(cfg: CollectConfig) -> dict:

@@ -26,9 +26,9 @@ from training.precision import PRECISIONS as TRAIN_PRECISIONS
 from training.precision import arithmetic
 
 PRECISIONS = (*TRAIN_PRECISIONS, "bf16")
-"""Arithmetic of the candidate transitions: plain float32; float32 with TF32 matmuls; bf16
-autocast (matmuls in bf16, LayerNorm in float32); a bf16 copy of the transition weights (every
-op in bf16, half the memory traffic of the edge activations)."""
+"""Arithmetic of the candidate transitions: training's modes (:mod:`training.precision`:
+float32 as torch has it, TF32, bf16 autocast with LayerNorm in float32), or ``bf16``, a bf16 copy
+of the transition weights (every op in bf16, half the memory traffic of the edge activations)."""
 
 
 class PlanningModel(Protocol):

@@ -13,7 +13,7 @@ backend (``--backend``: MJWarp, or plain MuJoCo on the CPU's threads):
   and the share of worlds still holding it;
 - **settle**: the largest block speed at the end of every primitive of the expert runs [m/s];
 - **expert**: the optimal expert's success on ``--tasks`` (``--episodes`` each, one batch of
-  worlds per task), unstable worlds counted.
+  worlds per env), unstable worlds counted.
 
 Prints a table and writes JSON after every variant.
 
@@ -115,36 +115,49 @@ def carry_slip(args: argparse.Namespace, variant: tuple, nworld: int) -> dict:
                 slip_p95_mm=float(1e3 * np.percentile(slip, 95)) if slip.size else None)
 
 
-def expert(args: argparse.Namespace, variant: tuple, env_name: str, task_name: str) -> dict:
-    """Optimal-expert success of one task, and the largest speed of a block not held after a
-    primitive (the settle phase must leave blocks at rest)."""
+def expert(args: argparse.Namespace, variant: tuple, env_name: str,
+           task_names: list[str]) -> list[dict]:
+    """Optimal-expert success of every task of ``task_names`` (one batch of worlds for all of
+    them, ``--episodes`` worlds each, one episode per world), and the largest speed of a block
+    not held after a primitive (the settle phase must leave blocks at rest)."""
+    tasks = [get_task(env_name, name) for name in task_names]
     episodes = args.episodes
-    env = BatchedEnv(env_config(args, variant, min(episodes, args.max_worlds), env_name,
-                                args.seed))
-    task = get_task(env_name, task_name)
-    runner = EpisodeRunner.with_experts(env, [task], "optimal", seed=args.seed,
-                                        episodes=episodes)
+    env = BatchedEnv(env_config(args, variant, episodes * len(tasks), env_name, args.seed))
+    task_of = np.repeat(np.arange(len(tasks)), episodes)
+    runner = EpisodeRunner.with_experts(env, tasks, "optimal", seed=args.seed,
+                                        task_of=task_of, episodes=env.nworld)
     dofs = (env.index.obj_qvel[:, None] + np.arange(3)[None]).reshape(-1)
-    success = unstable = 0
-    settle = 0.0
+    success, unstable = np.zeros(env.nworld, bool), np.zeros(env.nworld, bool)
+    settle = np.zeros(env.nworld)
     while runner.active.any():
         moving = runner.active.copy()
         report = runner.step()
         speed_ = np.linalg.norm(env.qvel.cpu().numpy()[:, dofs].reshape(env.nworld, -1, 3), axis=-1)
         resting = (moving & ~report.unstable)[:, None] & ~env.held  # held blocks ride the arm
-        if resting.any():
-            settle = max(settle, float(speed_[resting].max()))
-        success += int(report.success[report.done].sum())
-        unstable += int(report.unstable.sum())
-    return dict(env=env_name, task=task_name, episodes=episodes, success_rate=success / episodes,
-                unstable=unstable, settle_max_speed=settle, constraint_usage=env.peak_usage())
+        settle = np.maximum(settle, np.where(resting, speed_, 0.0).max(axis=1))
+        success |= report.success & report.done
+        unstable |= report.unstable
+    usage = env.peak_usage()
+    return [dict(env=env_name, task=task.name, episodes=episodes,
+                 success_rate=float(success[task_of == i].mean()),
+                 unstable=int(unstable[task_of == i].sum()),
+                 settle_max_speed=float(settle[task_of == i].max()), constraint_usage=usage)
+            for i, task in enumerate(tasks)]
+
+
+def by_env(tasks: list[str]) -> dict[str, list[str]]:
+    """``env:task`` names grouped by env, in their order."""
+    groups: dict[str, list[str]] = {}
+    for text in tasks:
+        env, task = text.split(":")
+        groups.setdefault(env, []).append(task)
+    return groups
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cpu")
     p.add_argument("--backend", default="auto", choices=("auto", "warp", "mujoco"))
-    p.add_argument("--max-worlds", type=int, default=1024, help="worlds of one expert batch")
     p.add_argument("--variants", nargs="+", default=list(VARIANTS))
     p.add_argument("--nworld", type=int, nargs="*", default=[4096], help="none: skip speed")
     p.add_argument("--primitives", type=int, default=3)
@@ -167,7 +180,8 @@ def main() -> None:
                    speed=[bench_env(env_config(args, variant, n), args.primitives)
                           for n in args.nworld],
                    slip=carry_slip(args, variant, args.slip_worlds) if args.slip_worlds else {},
-                   expert=[expert(args, variant, *t.split(":")) for t in args.tasks])
+                   expert=[e for env, names in by_env(args.tasks).items()
+                           for e in expert(args, variant, env, names)])
         row["wall_s"] = time.perf_counter() - t0
         rows.append(row)
         print_row(row, flush=True)

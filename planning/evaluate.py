@@ -99,6 +99,8 @@ class PlanConfig:
     match_cost: str = option("l2", choices=MATCH_COSTS, help="per-pair matching cost")
     memory_budget: int = option(2**30, help="bytes of working memory per chunk of candidates")
     precision: str = option("fp32", choices=PRECISIONS, help="arithmetic of the transitions")
+    compile: bool = option(False, help="torch.compile the candidate transitions (fuses the "
+                           "edge ops; the first decision compiles)")
     max_actions: int = option(MAX_ACTIONS, help="actions per episode")
     device: str = option("cpu", help="cpu, cuda or cuda:N (cuda:N only with one worker)")
     workers: int = option(1, help="Ray workers; shards of episodes are spread over them")
@@ -195,6 +197,7 @@ class ModelSpec:
     device: str
     precision: str
     grid: int
+    compile: bool = False
 
     @property
     def member_selection(self) -> int | tuple[int, ...] | None:
@@ -207,7 +210,7 @@ class ModelSpec:
 def model_spec(cfg: PlanConfig, device: str | None = None) -> ModelSpec:
     """The :class:`ModelSpec` of ``cfg`` (on ``device``, default ``cfg.device``)."""
     return ModelSpec(cfg.model, cfg.env, resolved_delta(cfg), cfg.members,
-                     device or cfg.device, cfg.precision, cfg.grid)
+                     device or cfg.device, cfg.precision, cfg.grid, cfg.compile)
 
 
 @lru_cache(maxsize=4)
@@ -220,7 +223,7 @@ def load_model(spec: ModelSpec) -> Any:
                            pick_radius=oracle_pick_radius(spec.grid))
     return EnsembleModel.from_run(spec.model, spec.env, len(default_kinds(spec.env)), spec.delta,
                                   members=spec.member_selection, device=spec.device,
-                                  precision=spec.precision)
+                                  precision=spec.precision, compile=spec.compile)
 
 
 def search_config(cfg: PlanConfig) -> SearchConfig:

@@ -201,3 +201,19 @@ class _Latent:
 
     def encode(self, z: torch.Tensor) -> torch.Tensor:
         return z
+
+
+def test_compiled_transitions_score_like_eager(tmp_path, fake_run) -> None:
+    """``compile=True`` (torch.compile of the candidate transitions) changes no decision."""
+    fake_run(tmp_path)
+    g = torch.Generator().manual_seed(1)
+    obs, goal_obs = torch.randn(2, 2, 3, 14, 18, 18, generator=g)
+    held = torch.tensor([False, True])
+    cfg = SearchConfig(grid=6, keep_grid=True, memory_budget=200_000)
+    decisions = []
+    for compile in (False, True):
+        model = EnsembleModel.from_run(tmp_path, "cubes", 3, delta=0.5, compile=compile)
+        decisions.append(decide(model, obs, encode_goal(model, goal_obs), held, cfg))
+    torch.testing.assert_close(decisions[1].grid_values, decisions[0].grid_values,
+                               rtol=1e-4, atol=1e-5)
+    assert torch.equal(decisions[1].index, decisions[0].index)

@@ -1,0 +1,69 @@
+#!/usr/bin/env bash
+# One warm GPU machine, several back-to-back device calls (each ≤ 10 min): Cubes at scale —
+# collection speed cold and warm (issue 10), the whole pipeline (collect 200k, train, evaluation
+# and ranking sets, evaluate, plan, report: issues 11 and 13) in the background, and the
+# optimal expert on all 21 tasks and the oracle planner beside its training.
+# Run from the repo root on the device machine with the offline wheels in /tmp/site
+# (benchmarks/RESULTS.md, "How the GPU runs are made"). Stages, several per call allowed:
+#   cold          collect_throughput.py, 8,192 worlds, empty kernel cache (start-up + rate)
+#   pipeline-bg   fwm pipeline --preset cubes-paper (+ $OVERRIDES) in the background
+#   wait-collect  wait until the pipeline's collect step has finished
+#   experts       optimal expert, 21 tasks x $EPISODES episodes, on MJWarp (solver_sweep.py)
+#   oracle        oracle closed loop, 5 Cubes tasks x $ORACLE_EPISODES episodes
+#   wait          wait for the pipeline until it ends or the call has run $DEADLINE s
+# Progress is timestamped in $OUT/session.log; the pipeline's log and outputs are copied to
+# $OUT after every stage. The pipeline lives in /tmp/fwm-q (kept between calls of one machine).
+set -uo pipefail
+export PYTHONPATH=/tmp/site:$PWD:${PYTHONPATH:-} PYTHONUNBUFFERED=1 FWM_PROGRESS=1
+OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"; Q=/tmp/fwm-q; mkdir -p $Q
+DEADLINE=${DEADLINE:-560}; DEV=${DEV:-cuda}
+OVERRIDES=${OVERRIDES:-collect.worlds=8192 train.ensemble=5 train.epochs=25 train.lr=5e-4
+  train.precision=tf32 evaluate.episodes=256 evaluate.examples=200 evaluate.worlds=512
+  plan.episodes=20 plan.worlds=20 plan.compile=true plan.memory_budget=17179869184}
+log() { echo "[$(date +%T)] $*" | tee -a "$OUT/session.log"; }
+step() { grep -a '^\[[0-9]/[0-9]\]\|^preset' $Q/pipeline.log 2>/dev/null | tail -1; }
+
+copy_outputs() {  # small files only: logs, configs, summaries, metrics, the report
+  cp $Q/pipeline.log "$OUT/pipeline.log" 2>/dev/null; [ -d $Q/run ] || return 0
+  (cd $Q/run && find . -name '*.json' -size -2M -o -name '*.md' -o -name '*.html' \
+     -o -name '*.png' -size -3M -o -name 'events.out.tfevents*' -size -4M \
+     | grep -v '/shards/\|/checkpoints/' | tar -cf - -T - 2>/dev/null) | (mkdir -p "$OUT/run" \
+     && tar -xf - -C "$OUT/run")
+}
+
+log "$(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null)"
+for stage in "$@"; do
+  log "stage $stage"
+  case $stage in
+    cold)
+      python benchmarks/collect_throughput.py --device $DEV --worlds 8192 \
+        --transitions ${COLD_TRANSITIONS:-40960} --out "$OUT/collect_cold_8192.json" 2>&1 \
+        | tr '\r' '\n' | grep -v '^Module \|it/s\]$' | tee -a "$OUT/session.log" ;;
+    pipeline-bg)
+      # shellcheck disable=SC2086
+      ( setsid nohup bash -c "echo \"[\$(date +%T)] pipeline starts\"; \
+          python -m fwm pipeline --preset cubes-paper --device $DEV --out $Q/run $OVERRIDES; \
+          echo \"[\$(date +%T)] pipeline exit \$?\"; touch $Q/done" >>$Q/pipeline.log 2>&1 & ) ;;
+    wait-collect)
+      until grep -aq '^\[2/' $Q/pipeline.log || [ -f $Q/done ] || [ $SECONDS -ge $DEADLINE ]; do
+        sleep 5; done
+      log "$(step)" ;;
+    experts)
+      python benchmarks/solver_sweep.py --device $DEV --variants fast --nworld --slip-worlds 0 \
+        --tasks all --episodes ${EPISODES:-100} --out "$OUT/expert_all_tasks.json" 2>&1 \
+        | grep -v '^Module ' | tee -a "$OUT/session.log" ;;
+    oracle)
+      python -m fwm plan oracle --env cubes --tasks train zero_shot \
+        --episodes ${ORACLE_EPISODES:-100} --worlds ${ORACLE_EPISODES:-100} --grid ${ORACLE_GRID:-100} \
+        --device $DEV --out $Q/oracle --overwrite 2>&1 | tr '\r' '\n' | grep -v 'it/s\]$' \
+        | tail -5 | tee -a "$OUT/session.log"
+      cp $Q/oracle/summary.json "$OUT/oracle_cubes_summary.json" ;;
+    wait)
+      until [ -f $Q/done ] || [ $SECONDS -ge $DEADLINE ]; do
+        sleep 15; log "$(step) | $(tail -c 400 $Q/pipeline.log | tr '\r' '\n' | grep -a . | tail -1)"
+      done ;;
+    *) log "unknown stage $stage"; exit 2 ;;
+  esac
+  copy_outputs
+done
+log "done; GPU memory used $(nvidia-smi --query-gpu=memory.used --format=csv,noheader 2>/dev/null)"

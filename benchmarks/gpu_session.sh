@@ -1,74 +1,63 @@
 #!/usr/bin/env bash
 # One GPU session of the simulation core; results go to $OUT (the device tool brings them back).
 # Run on the device machine from the repo root after the offline wheels are unpacked into
-# /tmp/site (see benchmarks/RESULTS.md):  bash benchmarks/gpu_session.sh STAGE
-# STAGE: throughput | cubes | shapes-train | shapes-zero_shot | collect | train | quality | all | short
-# (all: the collect and train benchmarks and a short Cubes quality run, sized for one call;
-#  short: the training benchmark and the 8192-world collection row only)
+# /tmp/site (see benchmarks/RESULTS.md):  bash benchmarks/gpu_session.sh STAGE [STAGE ...]
+# Every stage fits one device call (≤ 10 min) and runs to its end: no stage is cut by a
+# timeout shorter than its start-up (MJWarp's first primitive at 8,192 worlds takes up to
+# 2 minutes with an empty kernel cache). Timestamped progress goes to $OUT/session.log.
+#   throughput        physics world-steps/s at 1,024-8,192 worlds (sim_throughput.py)
+#   cubes             optimal expert, every Cubes task, 100 episodes each
+#   shapes-train      optimal expert, Shapes training tasks;  shapes-zero_shot: the others
+#   collect           end-to-end collection at 1,024 / 4,096 / 8,192 worlds
+#   collect-200k      200,000 Cubes data-policy transitions at 8,192 worlds (issue 10's goal)
+#   train             training member-samples/s for 1 / 5 / 20 members, every precision
+#   quality           Cubes: collect, train a 5-member ensemble, evaluate (fwm commands)
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD:${PYTHONPATH:-} PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
-stage=${1:-throughput}
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee -a "$OUT/gpu.txt"
-python -c "import mujoco, warp, torch; print('mujoco', mujoco.__version__, 'warp', warp.__version__, 'torch', torch.__version__)"
-case $stage in
-  throughput)
-    python benchmarks/sim_throughput.py --device cuda --nworld 1024 2048 4096 8192 --primitives 2 \
-      --out "$OUT/sim_throughput_gpu.json" 2>&1 | tee "$OUT/sim_throughput.log" ;;
-  cubes)
-    python benchmarks/expert_success.py --device cuda --env cubes --episodes 100 --worlds 100 \
-      --out "$OUT/expert_success_cubes.json" 2>&1 | tee "$OUT/expert_success_cubes.log" ;;
-  shapes-train|shapes-zero_shot)
-    python benchmarks/expert_success.py --device cuda --env shapes --split "${stage#shapes-}" \
-      --episodes 100 --worlds 100 --out "$OUT/expert_success_$stage.json" 2>&1 \
-      | tee "$OUT/expert_success_$stage.log" ;;
-  collect)  # end-to-end collection: sim + render + crops + write, growing worlds per GPU
-    for wt in 1024:20480 4096:40960 8192:81920; do
-      python benchmarks/collect_throughput.py --device cuda --worlds "${wt%%:*}" \
-        --transitions "${wt##*:}" --out "$OUT/collect_throughput_${wt%%:*}.json" 2>&1 \
-        | tee -a "$OUT/collect_throughput.log"
-    done ;;
-  train)
-    python benchmarks/train_throughput.py --device cuda --members 1 5 20 --batches 20 \
-      --out "$OUT/train_throughput_gpu.json" 2>&1 | tee "$OUT/train_throughput.log" ;;
-  quality)  # Cubes: collect train + evaluation sets, train a 5-member ensemble, evaluate
-    D=/tmp/fwm-data; R=$OUT/run_cubes; export FWM_PROGRESS=1
-    fwm() { python -m fwm "$@"; }
-    fwm collect --env cubes --split train --transitions "${QUALITY_TRANSITIONS:-50000}" \
-      --worlds 5120 --device cuda --out $D/train 2>&1 | tail -2 | tee -a "$OUT/quality.log"
-    for split in train zero_shot; do
-      fwm collect --env cubes --split $split --policy optimal --episodes 500 --worlds 500 \
-        --device cuda --out $D/opt_$split 2>&1 | tail -1 | tee -a "$OUT/quality.log"
-      fwm collect --env cubes --split $split --ranking --examples 200 --worlds 2200 \
-        --device cuda --out $D/rank_$split 2>&1 | tail -1 | tee -a "$OUT/quality.log"
-    done
-    fwm train --data $D/train --ensemble 5 --epochs "${QUALITY_EPOCHS:-30}" --device cuda \
-      --inline --out $R 2>&1 | tail -3 | tee -a "$OUT/quality.log"
-    fwm evaluate $R --data $D/opt_train $D/opt_zero_shot $D/rank_train $D/rank_zero_shot \
-      --device cuda 2>&1 | tail -20 | tee -a "$OUT/quality.log"
-    for d in train opt_train rank_train; do fwm data info $D/$d >> "$OUT/quality.log"; done ;;
-  short)
-    timeout 45 python benchmarks/train_throughput.py --device cuda --members 1 5 20 --batches 10 \
-      --out "$OUT/train_throughput_gpu.json" 2>&1 | tee "$OUT/train_throughput.log"
-    timeout 160 python benchmarks/collect_throughput.py --device cuda --worlds 8192 \
-      --transitions 81920 --out "$OUT/collect_throughput_8192.json" 2>&1 \
-      | tee -a "$OUT/collect_throughput.log" ;;
-  all)
-    D=/tmp/fwm-data; R=$OUT/run_cubes; mkdir -p $D
-    timeout 170 python benchmarks/collect_throughput.py --device cuda --worlds 8192 \
-      --transitions 81920 --keep $D/tp --out "$OUT/collect_throughput_8192.json" 2>&1 \
-      | tee -a "$OUT/collect_throughput.log"
-    timeout 50 python benchmarks/train_throughput.py --device cuda --members 1 5 20 --batches 10 \
-      --out "$OUT/train_throughput_gpu.json" 2>&1 | tee "$OUT/train_throughput.log"
-    timeout 40 python -m fwm collect --env cubes --split zero_shot --policy optimal --episodes 256 \
-      --worlds 256 --device cuda --out $D/opt_zero_shot 2>&1 | tail -1 | tee -a "$OUT/quality.log"
-    timeout 60 python -m fwm train --data $D/tp/worlds-8192 --ensemble 5 --epochs "${QUALITY_EPOCHS:-3}" \
-      --device cuda --inline --out $R 2>&1 | tail -3 | tee -a "$OUT/quality.log"
-    timeout 30 python -m fwm evaluate $R --data $D/opt_zero_shot --device cuda 2>&1 | tail -8 \
-      | tee -a "$OUT/quality.log"
-    rm -rf $R/checkpoints
-    timeout 60 python benchmarks/collect_throughput.py --device cuda --worlds 2048 \
-      --transitions 20480 --out "$OUT/collect_throughput_2048.json" 2>&1 \
-      | tee -a "$OUT/collect_throughput.log" ;;
-esac
-nvidia-smi --query-gpu=memory.used --format=csv,noheader | tee -a "$OUT/gpu.txt"
+log() { echo "[$(date +%T)] $*" | tee -a "$OUT/session.log"; }
+run() { "$@" 2>&1 | tr '\r' '\n' | grep -v '^Module \|it/s\]$' | tee -a "$OUT/session.log"; }
+fwm() { python -m fwm "$@"; }
+log "$(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader)"
+log "$(python -c "import mujoco, warp, torch; print('mujoco', mujoco.__version__, 'warp', \
+  warp.__version__, 'torch', torch.__version__)")"
+for stage in "${@:-throughput}"; do
+  log "stage $stage"
+  case $stage in
+    throughput)
+      run python benchmarks/sim_throughput.py --device cuda --nworld 1024 2048 4096 8192 \
+        --primitives 2 --out "$OUT/sim_throughput_gpu.json" ;;
+    cubes)
+      run python benchmarks/expert_success.py --device cuda --env cubes --episodes 100 \
+        --worlds 100 --out "$OUT/expert_success_cubes.json" ;;
+    shapes-train|shapes-zero_shot)
+      run python benchmarks/expert_success.py --device cuda --env shapes \
+        --split "${stage#shapes-}" --episodes 100 --worlds 100 \
+        --out "$OUT/expert_success_$stage.json" ;;
+    collect)  # sim + render + crops + policy + write, growing worlds per GPU
+      for wt in 1024:20480 4096:40960 8192:81920; do
+        run python benchmarks/collect_throughput.py --device cuda --worlds "${wt%%:*}" \
+          --transitions "${wt##*:}" --out "$OUT/collect_throughput_${wt%%:*}.json"
+      done ;;
+    collect-200k)
+      run python benchmarks/collect_throughput.py --device cuda --worlds 8192 \
+        --transitions 200000 --out "$OUT/collect_throughput_200k.json" ;;
+    train)
+      run python benchmarks/train_throughput.py --device cuda --members 1 5 20 --batches 20 \
+        --precisions fp32 tf32 bf16-autocast --out "$OUT/train_throughput_gpu.json" ;;
+    quality)  # Cubes: collect train + evaluation sets, train a 5-member ensemble, evaluate
+      D=/tmp/fwm-data; R=/tmp/fwm-run; export FWM_PROGRESS=1
+      run fwm collect --env cubes --split train --transitions "${QUALITY_TRANSITIONS:-50000}" \
+        --worlds 5120 --device cuda --out $D/train --resume
+      for split in train zero_shot; do
+        run fwm collect --env cubes --split $split --policy optimal --episodes 256 \
+          --worlds 256 --device cuda --out $D/opt_$split --resume
+      done
+      run fwm train --data $D/train --ensemble 5 --epochs "${QUALITY_EPOCHS:-10}" \
+        --precision tf32 --device cuda --out $R $([ -f $R/config.json ] && echo --resume)
+      run fwm evaluate $R --data $D/opt_train $D/opt_zero_shot --device cuda --overwrite
+      cp $R/metrics.json $R/summary.json "$OUT/" ;;
+    *) log "unknown stage $stage"; exit 2 ;;
+  esac
+done
+log "done; GPU memory used $(nvidia-smi --query-gpu=memory.used --format=csv,noheader)"

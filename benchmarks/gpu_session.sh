@@ -44,7 +44,7 @@ for stage in "${@:-throughput}"; do
         --transitions 200000 --out "$OUT/collect_throughput_200k.json" ;;
     train)
       run python benchmarks/train_throughput.py --device cuda --members 1 5 20 --batches 20 \
-        --precisions fp32 tf32 bf16-autocast --out "$OUT/train_throughput_gpu.json" ;;
+        --precisions fp32 tf32 bf16-autocast --compile --out "$OUT/train_throughput_gpu.json" ;;
     quality)  # Cubes: collect train + evaluation sets, train a 5-member ensemble, evaluate
       D=/tmp/fwm-data; R=/tmp/fwm-run; export FWM_PROGRESS=1
       run fwm collect --env cubes --split train --transitions "${QUALITY_TRANSITIONS:-50000}" \

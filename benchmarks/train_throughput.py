@@ -26,6 +26,7 @@ import platform
 import sys
 import time
 from collections.abc import Callable
+from itertools import product
 from pathlib import Path
 
 import torch
@@ -74,10 +75,13 @@ def batch_source(args: argparse.Namespace, device: torch.device,
 
 
 def time_steps(ens: VectorizedEnsemble, get_batch: Callable, pool: int, batch_size: int,
-               steps: int, warmup: int, device: torch.device, precision: str = "fp32") -> float:
-    """Seconds for ``steps`` training steps of ``ens`` (after ``warmup`` untimed steps) in
-    ``precision``."""
+               steps: int, warmup: int, device: torch.device, precision: str = "fp32",
+               compile: bool = False) -> float:
+    """Seconds for ``steps`` training steps of ``ens`` (after ``warmup`` untimed steps, which
+    also compile) in ``precision``, with the loss through :func:`torch.compile` if
+    ``compile``."""
     opt = make_optimizer(ens)
+    loss_fn = torch.compile(ens.loss, dynamic=False) if compile else None
     seeds = ens.seeds
     idx = member_batch_indices(pool, batch_size, seeds, epoch=0)
     gens = [torch.Generator().manual_seed(s) for s in seeds]
@@ -88,7 +92,7 @@ def time_steps(ens: VectorizedEnsemble, get_batch: Callable, pool: int, batch_si
         batch = get_batch(idx[:, i % idx.shape[1]])
         perm = torch.stack([torch.randperm(batch_size, generator=g) for g in gens]).to(device)
         with arithmetic(precision, device):
-            train_step(ens, opt, batch, perm)
+            train_step(ens, opt, batch, perm, loss_fn=loss_fn)
         _sync(device)
         if i >= warmup:
             elapsed += time.perf_counter() - t0
@@ -109,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
     p.add_argument("--precisions", nargs="+", default=["fp32"], choices=PRECISIONS,
                    help="vectorised step timed in each (sequential: fp32 only)")
+    p.add_argument("--compile", action="store_true",
+                   help="also time each precision with the loss compiled (PRECISION+compile)")
     p.add_argument("--out", help="JSON results file")
     args = p.parse_args(argv)
     if args.threads:
@@ -122,10 +128,11 @@ def main(argv: list[str] | None = None) -> int:
     for m in args.members:
         seeds = list(range(m))
         vec_by = {}
-        for precision in args.precisions:
+        for precision, compile in product(args.precisions, (False, True)[: 1 + args.compile]):
             ens = VectorizedEnsemble(cfg, seeds).to(device)
-            vec_by[precision] = time_steps(ens, get_batch, pool, args.batch_size, args.batches,
-                                           args.warmup, device, precision)
+            vec_by[precision + "+compile" * compile] = time_steps(
+                ens, get_batch, pool, args.batch_size, args.batches, args.warmup, device,
+                precision, compile)
             del ens
         vec = vec_by[args.precisions[0]]
         seq = 0.0

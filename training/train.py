@@ -44,12 +44,14 @@ checkpoint. For testing that path, ``FWM_FAULT_EXIT=G:E`` makes group G's worker
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
 import os
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -170,6 +172,8 @@ class TrainConfig:
                         choices=("float32", "float64"))
     precision: str = option("fp32", choices=PRECISIONS,
                             help="arithmetic of the training step (training/precision.py)")
+    compile: bool = option(False, help="torch.compile the loss, forward and backward (same "
+                           "results up to float rounding; the first step compiles)")
     max_retries: int = option(3, help="re-runs of a group whose Ray worker died", cli=False)
     resume: bool = option(False, help="continue the run in --out (options left out are the "
                           "run's)")
@@ -388,14 +392,14 @@ def evaluate_transitions(ens: VectorizedEnsemble, frames: Frames, idx: torch.Ten
 
 
 def train_step(ens: VectorizedEnsemble, opt: torch.optim.Optimizer, batch: TransitionBatch,
-               perm: torch.Tensor, precision: str = "fp32",
+               perm: torch.Tensor, precision: str = "fp32", loss_fn: Callable | None = None,
                ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """One optimiser step of every member: ``batch`` fields ``(M, B, ...)``, negatives' batch
     permutations ``perm (M, B)``, forward pass in ``precision``
-    (:data:`training.precision.PRECISIONS`). Returns the detached per-member losses and loss
-    terms."""
+    (:data:`training.precision.PRECISIONS`) through ``loss_fn`` (default ``ens.loss``; e.g.
+    its :func:`torch.compile`). Returns the detached per-member losses and loss terms."""
     with arithmetic(precision, batch.obs.device):
-        loss, terms = ens.loss(batch.obs, batch.action, batch.next_obs, perm=perm)
+        loss, terms = (loss_fn or ens.loss)(batch.obs, batch.action, batch.next_obs, perm=perm)
     if precision != "fp32":  # the loss in float32 whatever autocast computed it in
         loss, terms = loss.float(), {k: v.float() for k, v in terms.items()}
     opt.zero_grad(set_to_none=True)
@@ -446,6 +450,12 @@ class GroupRun:
     @property
     def dtype(self) -> torch.dtype:
         return next(self.ens.parameters()).dtype
+
+    @functools.cached_property
+    def loss_fn(self) -> Callable:
+        """The ensemble's loss, through :func:`torch.compile` where ``cfg.compile`` asks (every
+        batch has the same shape, so one graph serves the run)."""
+        return torch.compile(self.ens.loss, dynamic=False) if self.cfg.compile else self.ens.loss
 
     @property
     def n_batches(self) -> int:
@@ -537,7 +547,8 @@ def contrastive_epoch(g: GroupRun) -> None:
     for b in range(g.n_batches):
         batch = member_batch(g.frames, g.train_t[idx[:, b]], g.dtype)
         perm = torch.stack([torch.randperm(bsz, generator=n) for n in negatives])
-        loss, terms = train_step(g.ens, g.opt, batch, perm.to(batch.obs.device), cfg.precision)
+        loss, terms = train_step(g.ens, g.opt, batch, perm.to(batch.obs.device), cfg.precision,
+                                 g.loss_fn)
         g.step += 1
         g.samples += bsz * members
         for k, v in {"total": loss, **terms}.items():

@@ -1,5 +1,6 @@
 """Training arithmetic modes (training/precision.py): bf16 autocast stays close to float32,
-flags are restored, and bad settings are refused before any work."""
+flags are restored, and bad settings are refused before any work; the compiled loss
+(``TrainConfig.compile``) trains as the eager one."""
 
 import dataclasses
 
@@ -27,14 +28,17 @@ def _batch(members: int, b: int = 16, k: int = 3) -> TransitionBatch:
                            frame=torch.zeros(members, b, dtype=torch.long))
 
 
-def _losses(precision: str, steps: int = 3) -> tuple[list[torch.Tensor], VectorizedEnsemble]:
+def _losses(precision: str, steps: int = 3, compile: bool = False,
+            ) -> tuple[list[torch.Tensor], VectorizedEnsemble]:
     torch.manual_seed(0)
     ens = VectorizedEnsemble(default_config(hidden_dim=64), seeds=[0, 1])
     opt = make_optimizer(ens)
     batch = _batch(2)
     perm = torch.stack([torch.randperm(16, generator=torch.Generator().manual_seed(s))
                         for s in (0, 1)])
-    return [train_step(ens, opt, batch, perm, precision)[0] for _ in range(steps)], ens
+    loss_fn = torch.compile(ens.loss, dynamic=False) if compile else None
+    return [train_step(ens, opt, batch, perm, precision, loss_fn)[0]
+            for _ in range(steps)], ens
 
 
 def test_bf16_autocast_trains_close_to_float32():
@@ -65,3 +69,13 @@ def test_bad_precision_settings_are_refused():
         validate(dataclasses.replace(cfg, precision="fp16"))
     with pytest.raises(ConfigError, match="needs dtype float32"):
         validate(dataclasses.replace(cfg, precision="bf16-autocast", dtype="float64"))
+
+
+def test_compiled_loss_trains_as_the_eager_one():
+    ref, ref_ens = _losses("fp32")
+    compiled, compiled_ens = _losses("fp32", compile=True)
+    for a, b in zip(ref, compiled, strict=True):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
+    w_ref, w_c = ref_ens.state_dict(), compiled_ens.state_dict()
+    for name, w in w_ref.items():  # parameters and BatchNorm statistics alike
+        torch.testing.assert_close(w_c[name], w, rtol=1e-3, atol=1e-5, msg=name)

@@ -4,7 +4,9 @@
 # and ranking sets, evaluate, plan, report: issues 11 and 13) in the background, and the
 # optimal expert on all 21 tasks and the oracle planner beside its training.
 # Run from the repo root on the device machine with the offline wheels in /tmp/site
-# (benchmarks/RESULTS.md, "How the GPU runs are made"). Stages, several per call allowed:
+# (benchmarks/RESULTS.md, "How the GPU runs are made"), except `torch`, which needs only torch and
+# tqdm (the first call, while it carries the pack's first part). Stages, several per call allowed:
+#   torch         compiled training step and fp32-compiled decision latency (torch only)
 #   cold          collect_throughput.py, 8,192 worlds, empty kernel cache (start-up + rate)
 #   pipeline-bg   fwm pipeline --preset cubes-paper (+ $OVERRIDES) in the background
 #   wait-collect  wait until the pipeline's collect step has finished
@@ -35,6 +37,14 @@ log "$(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,nohe
 for stage in "$@"; do
   log "stage $stage"
   case $stage in
+    torch)
+      python benchmarks/train_throughput.py --device $DEV --members 20 5 --batches 10 \
+        --warmup 2 --precisions tf32 bf16-autocast --compile \
+        --out "$OUT/train_throughput_compile.json" 2>&1 | grep -v 'Warning\|check(' \
+        | tee -a "$OUT/session.log"
+      python benchmarks/plan_throughput.py --device $DEV --members 5 20 --objects 6 --grid 100 \
+        --precisions fp32 --compile fp32 --repeats 5 --out "$OUT/plan_throughput_compile.json" \
+        2>&1 | grep -v 'Warning\|check(' | tee -a "$OUT/session.log" ;;
     cold)
       python benchmarks/collect_throughput.py --device $DEV --worlds 8192 \
         --transitions ${COLD_TRANSITIONS:-40960} --out "$OUT/collect_cold_8192.json" 2>&1 \

@@ -11,13 +11,12 @@
 #   collect           end-to-end collection at 1,024 / 4,096 / 8,192 worlds
 #   collect-200k      200,000 Cubes data-policy transitions at 8,192 worlds (issue 10's goal)
 #   train             training member-samples/s for 1 / 5 / 20 members, every precision
-#   quality           Cubes: collect, train a 5-member ensemble, evaluate (fwm commands)
+# Model quality at scale is benchmarks/gpu_quality_session.sh (the whole fwm pipeline).
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD:${PYTHONPATH:-} PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 log() { echo "[$(date +%T)] $*" | tee -a "$OUT/session.log"; }
 run() { "$@" 2>&1 | tr '\r' '\n' | grep -v '^Module \|it/s\]$' | tee -a "$OUT/session.log"; }
-fwm() { python -m fwm "$@"; }
 log "$(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader)"
 log "$(python -c "import mujoco, warp, torch; print('mujoco', mujoco.__version__, 'warp', \
   warp.__version__, 'torch', torch.__version__)")"
@@ -45,18 +44,6 @@ for stage in "${@:-throughput}"; do
     train)
       run python benchmarks/train_throughput.py --device cuda --members 1 5 20 --batches 20 \
         --precisions fp32 tf32 bf16-autocast --compile --out "$OUT/train_throughput_gpu.json" ;;
-    quality)  # Cubes: collect train + evaluation sets, train a 5-member ensemble, evaluate
-      D=/tmp/fwm-data; R=/tmp/fwm-run; export FWM_PROGRESS=1
-      run fwm collect --env cubes --split train --transitions "${QUALITY_TRANSITIONS:-50000}" \
-        --worlds 5120 --device cuda --out $D/train --resume
-      for split in train zero_shot; do
-        run fwm collect --env cubes --split $split --policy optimal --episodes 256 \
-          --worlds 256 --device cuda --out $D/opt_$split --resume
-      done
-      run fwm train --data $D/train --ensemble 5 --epochs "${QUALITY_EPOCHS:-10}" \
-        --precision tf32 --device cuda --out $R $([ -f $R/config.json ] && echo --resume)
-      run fwm evaluate $R --data $D/opt_train $D/opt_zero_shot --device cuda --overwrite
-      cp $R/metrics.json $R/summary.json "$OUT/" ;;
     *) log "unknown stage $stage"; exit 2 ;;
   esac
 done

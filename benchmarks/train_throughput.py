@@ -34,8 +34,8 @@ import torch
 from training.ensemble import VectorizedEnsemble, member_batch_indices
 from training.model import default_config
 from training.optim import make_optimizer
-from training.precision import PRECISIONS, arithmetic
-from training.train import member_batch, train_step
+from training.precision import PRECISIONS
+from training.train import loss_function, member_batch, train_step
 
 PAPER_MEMBERS, PAPER_EPOCHS, PAPER_TRANSITIONS = 20, 200, 200_000
 
@@ -78,10 +78,10 @@ def time_steps(ens: VectorizedEnsemble, get_batch: Callable, pool: int, batch_si
                steps: int, warmup: int, device: torch.device, precision: str = "fp32",
                compile: bool = False) -> float:
     """Seconds for ``steps`` training steps of ``ens`` (after ``warmup`` untimed steps, which
-    also compile) in ``precision``, with the loss through :func:`torch.compile` if
-    ``compile``."""
+    also compile) in ``precision``, with the loss compiled if ``compile``
+    (:func:`training.train.loss_function`)."""
     opt = make_optimizer(ens)
-    loss_fn = torch.compile(ens.loss, dynamic=False) if compile else None
+    loss_fn = loss_function(ens, compile)
     seeds = ens.seeds
     idx = member_batch_indices(pool, batch_size, seeds, epoch=0)
     gens = [torch.Generator().manual_seed(s) for s in seeds]
@@ -91,8 +91,7 @@ def time_steps(ens: VectorizedEnsemble, get_batch: Callable, pool: int, batch_si
         t0 = time.perf_counter()
         batch = get_batch(idx[:, i % idx.shape[1]])
         perm = torch.stack([torch.randperm(batch_size, generator=g) for g in gens]).to(device)
-        with arithmetic(precision, device):
-            train_step(ens, opt, batch, perm, loss_fn=loss_fn)
+        train_step(ens, opt, batch, perm, precision, loss_fn)
         _sync(device)
         if i >= warmup:
             elapsed += time.perf_counter() - t0

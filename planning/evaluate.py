@@ -197,7 +197,7 @@ class ModelSpec:
     device: str
     precision: str
     grid: int
-    compile: bool = False
+    compile: bool
 
     @property
     def member_selection(self) -> int | tuple[int, ...] | None:

@@ -391,13 +391,19 @@ def evaluate_transitions(ens: VectorizedEnsemble, frames: Frames, idx: torch.Ten
     return out
 
 
+def loss_function(ens: VectorizedEnsemble, compile: bool = False) -> Callable:
+    """``ens.loss``, or its :func:`torch.compile` (forward and backward; one graph per batch
+    shape) where ``compile`` asks: what :func:`train_step` calls."""
+    return torch.compile(ens.loss, dynamic=False) if compile else ens.loss
+
+
 def train_step(ens: VectorizedEnsemble, opt: torch.optim.Optimizer, batch: TransitionBatch,
                perm: torch.Tensor, precision: str = "fp32", loss_fn: Callable | None = None,
                ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """One optimiser step of every member: ``batch`` fields ``(M, B, ...)``, negatives' batch
     permutations ``perm (M, B)``, forward pass in ``precision``
     (:data:`training.precision.PRECISIONS`) through ``loss_fn`` (default ``ens.loss``; e.g.
-    its :func:`torch.compile`). Returns the detached per-member losses and loss terms."""
+    :func:`loss_function`'s compiled one). Returns the detached per-member losses and loss terms."""
     with arithmetic(precision, batch.obs.device):
         loss, terms = (loss_fn or ens.loss)(batch.obs, batch.action, batch.next_obs, perm=perm)
     if precision != "fp32":  # the loss in float32 whatever autocast computed it in
@@ -453,9 +459,9 @@ class GroupRun:
 
     @functools.cached_property
     def loss_fn(self) -> Callable:
-        """The ensemble's loss, through :func:`torch.compile` where ``cfg.compile`` asks (every
-        batch has the same shape, so one graph serves the run)."""
-        return torch.compile(self.ens.loss, dynamic=False) if self.cfg.compile else self.ens.loss
+        """The loss the steps call (:func:`loss_function`; every batch has the same shape, so
+        a compiled one needs one graph for the run)."""
+        return loss_function(self.ens, self.cfg.compile)
 
     @property
     def n_batches(self) -> int:

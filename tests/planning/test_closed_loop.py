@@ -76,7 +76,7 @@ def _states(seed: int) -> tuple[OracleObservation, OracleObservation, torch.Tens
 
 
 def test_grid_sharded_over_two_ray_workers_chooses_the_unsharded_actions() -> None:
-    spec = ModelSpec("oracle", "cubes", 0.25, (3,), "cpu", "fp32", 20)
+    spec = ModelSpec("oracle", "cubes", 0.25, (3,), "cpu", "fp32", 20, False)
     model = load_model(spec)
     assert model.members == 3
     plan = plan_workers(2, device="cpu")

@@ -13,7 +13,7 @@ from training.ensemble import VectorizedEnsemble
 from training.model import default_config
 from training.optim import make_optimizer
 from training.precision import arithmetic
-from training.train import TrainConfig, train_step, validate
+from training.train import TrainConfig, loss_function, train_step, validate
 
 
 def _batch(members: int, b: int = 16, k: int = 3) -> TransitionBatch:
@@ -36,7 +36,7 @@ def _losses(precision: str, steps: int = 3, compile: bool = False,
     batch = _batch(2)
     perm = torch.stack([torch.randperm(16, generator=torch.Generator().manual_seed(s))
                         for s in (0, 1)])
-    loss_fn = torch.compile(ens.loss, dynamic=False) if compile else None
+    loss_fn = loss_function(ens, compile)
     return [train_step(ens, opt, batch, perm, precision, loss_fn)[0]
             for _ in range(steps)], ens
 

@@ -13,8 +13,8 @@ through the shared :class:`sim.runner.EpisodeRunner`:
 2. **Planning.** The worlds are reset to the same placements and a :class:`PlannerPolicy`
    acts in all planned worlds at once: per step it observes (a trained model: the factored
    observation ``view.observation()``; the oracle: privileged state as
-   :class:`planning.oracle.OracleObservation`), reads ``holding`` from the gripper (both
-   fingers in contact, ``view.held.any(1)``, what the env itself uses to choose pick or place)
+   :class:`planning.oracle.OracleObservation`), reads ``holding`` from the gripper (the hand
+   closed on something, ``view.held.any(1)``, what the env itself uses to choose pick or place)
    and calls :func:`planning.search.decide` (or a sharded decider). Episodes end at the task's
    goal, when the world becomes unstable, after an IK failure, or after ``max_actions``
    actions (the paper's simulated budget is 20).

@@ -53,6 +53,10 @@ GRIPPER_OPEN = 0.0075
 """Finger position for an open hand: a 6 cm gap."""
 GRIPPER_RELEASE = 0.015
 """Finger position after a place: a 4.5 cm gap, so fingers don't push neighbouring blocks."""
+RELEASE_MARGIN = 0.0075
+"""A place opens each finger at least this far from where it grips [m], so a hand closed on
+something wider than a cube (two pinched blocks) lets go; for a cube it opens to
+:data:`GRIPPER_RELEASE`."""
 TOUCH_DIST = 0.002
 """A contact closer than this counts as a finger touching an object [m]."""
 MAX_QVEL = 100.0
@@ -114,6 +118,18 @@ def default_config() -> EnvConfig:
     return EnvConfig()
 
 
+def held_objects(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """(nworld, nobj) objects in the closed hand, from which objects each finger pad touches.
+
+    The hand is closed on something when both pads touch an object: the same one (a grasp) or
+    two different ones (a pinch of two blocks side by side, lifted together). Then every object
+    a pad touches is held; otherwise none is (a block resting on one pad is not in the hand).
+    This, like a real gripper's grasp detection, reads the fingers, not the blocks' poses.
+    """
+    gripping = left.any(axis=1) & right.any(axis=1)
+    return gripping[:, None] & (left | right)
+
+
 @dataclass
 class StepResult:
     """What one primitive did in each world (numpy arrays of length nworld)."""
@@ -122,7 +138,7 @@ class StepResult:
     ik_failed: np.ndarray
     """The target was unreachable; the arm stayed home and the action did nothing."""
     held: np.ndarray
-    """(nworld, nobj) objects held between both fingers after the primitive."""
+    """(nworld, nobj) objects in the closed hand after the primitive (:meth:`BatchedEnv.step`)."""
     unstable: np.ndarray
     """NaN, runaway velocity, deep penetration or contact/constraint overflow in this world."""
 
@@ -323,20 +339,21 @@ class BatchedEnv:
         height = np.where(d >= 0, 1.0 - d, 0.0)
         return height.max(axis=1)
 
-    def _held_bottom_offset(self, held_obj: np.ndarray) -> np.ndarray:
-        """TCP height above the lowest point of the held block, per world (0 when empty)."""
+    def _held_bottom_offset(self, held: np.ndarray) -> np.ndarray:
+        """TCP height above the lowest point of the held blocks, per world (0 when empty)."""
         pos, quat = self.object_poses()
         tcp = self.tcp_position()
         out = np.zeros(self.nworld)
-        w = np.flatnonzero(held_obj >= 0)
+        w, o = np.nonzero(held)
         if len(w) == 0:
             return out
-        o = held_obj[w]
         corners = np.stack(np.meshgrid([-1, 1], [-1, 1], [-1, 1]), -1).reshape(8, 3)
         local = corners[None] * self.sizes[o][:, None, :] / 2
         rot = quat_to_mat(quat[w, o])
-        lowest = pos[w, o, 2] + np.einsum("nij,nkj->nki", rot, local)[..., 2].min(axis=1)
-        out[w] = tcp[w, 2] - lowest
+        bottom = pos[w, o, 2] + np.einsum("nij,nkj->nki", rot, local)[..., 2].min(axis=1)
+        lowest = np.full(self.nworld, np.inf)
+        np.minimum.at(lowest, w, bottom)
+        out[np.unique(w)] = tcp[np.unique(w), 2] - lowest[np.unique(w)]
         return out
 
     def step(self, xy: np.ndarray, active: np.ndarray | None = None) -> StepResult:
@@ -358,11 +375,10 @@ class BatchedEnv:
         # An inactive world does nothing; its xy may come from a state that went unstable.
         xy = np.where(np.isfinite(xy), xy, np.asarray(WORKSPACE_CENTER[:2]))
         was_place = self.held.any(axis=1)
-        held_obj = np.where(was_place, self.held.argmax(axis=1), -1)
 
         surface = self._height_at(xy)
         grasp_z = np.maximum(surface - PICK_DEPTH, MIN_TCP_Z)
-        place_z = surface + self._held_bottom_offset(held_obj) + PLACE_CLEARANCE
+        place_z = surface + self._held_bottom_offset(self.held) + PLACE_CLEARANCE
         target_z = np.where(was_place, place_z, grasp_z)
         tcp = np.concatenate([
             np.c_[xy, target_z + PRE_HEIGHT], np.c_[xy, target_z]], axis=0)
@@ -379,8 +395,9 @@ class BatchedEnv:
         place_t = torch.as_tensor(was_place, device=self.torch_device)
         okv = okt[:, 0]
         g_start = torch.where(place_t, grip_now, torch.full_like(grip_now, GRIPPER_OPEN))
-        g_end = torch.where(place_t, torch.full_like(grip_now, GRIPPER_RELEASE),
-                            torch.full_like(grip_now, FINGER_STROKE))
+        fingers = self.qpos[:, torch.as_tensor(self.index.finger_qpos)].double().mean(1)
+        release = (fingers - RELEASE_MARGIN).clamp(0.0, GRIPPER_RELEASE)
+        g_end = torch.where(place_t, release, torch.full_like(grip_now, FINGER_STROKE))
         g_start = torch.where(okv, g_start, grip_now)
         g_end = torch.where(okv, g_end, grip_now)
         home = self.home.expand(self.nworld, 6)
@@ -406,8 +423,8 @@ class BatchedEnv:
                           self.data.contact.worldid, self._geom_obj,
                           self.index.pad_geoms[0], self.index.pad_geoms[1]],
                   outputs=[self._touch, self._min_dist], device=self.device)
-        touch = self._touch.numpy()
-        held = (touch[..., 0] == 1) & (touch[..., 1] == 1)
+        left, right = self._touch.numpy().transpose(2, 0, 1) == 1
+        held = held_objects(left, right)
         qpos = self.qpos.cpu().numpy()
         qvel = self.qvel.cpu().numpy()
         overflow = self.data.overflow.numpy() & OVERFLOW_UNSTABLE

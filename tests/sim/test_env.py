@@ -11,7 +11,7 @@ import torch
 import warp as wp
 
 from sim import ik
-from sim.env import BatchedEnv, EnvConfig
+from sim.env import BatchedEnv, EnvConfig, held_objects
 from sim.scene import HOME_QPOS, TOOL_OFFSET, build_model, default_config
 
 
@@ -90,6 +90,38 @@ def test_place_builds_a_two_stack_that_stands(env: BatchedEnv):
     assert np.linalg.norm(top[:2] - bottom[:2]) < 0.01
     assert abs(quat2[0, 0, 0]) > np.cos(np.deg2rad(10) / 2)
     assert not result.unstable.any()
+
+
+def test_two_pinched_blocks_are_held_and_placed_together(env: BatchedEnv):
+    """A pick beside a cube's centre, towards a neighbour 1 mm away, brings the far finger down
+    on the neighbour and lifts both cubes. The hand is then closed on something: both are held,
+    so the next action is a place, and it lets go of both on the table (before, the hand read as
+    empty and the next pick opened it on the way, dropping both from the arm's home height)."""
+    q = env.sample_placements(2)
+    q[:, :, 3:] = [1.0, 0.0, 0.0, 0.0]
+    q[:, 2:, :3] = [[0.40, -0.12, 0.015], [0.45, -0.12, 0.015], [0.50, -0.12, 0.015],
+                    [0.62, 0.12, 0.015]]
+    q[:, 0, :3] = [0.516, 0.021, 0.015]
+    q[:, 1, :3] = [0.547, 0.021, 0.015]
+    env.reset(block_qpos=q)
+    result = env.step(np.array([[0.516, 0.021], [0.5195, 0.021]]))
+    pos, _ = env.object_poses()
+    assert result.held[0].tolist() == [True] + [False] * 5  # world 0: a centred pick, one cube
+    assert result.held[1].tolist() == [True, True] + [False] * 4
+    assert (pos[1, :2, 2] > 0.3).all()
+    result = env.step(np.array([[0.45, 0.05], [0.45, 0.05]]))
+    pos, _ = env.object_poses()
+    assert result.was_place.all() and not result.held.any() and not result.unstable.any()
+    np.testing.assert_allclose(pos[:, 0, 2], 0.015, atol=2e-3)
+    np.testing.assert_allclose(pos[1, :2, 2], 0.015, atol=2e-3)
+    np.testing.assert_allclose(pos[1, :2, :2].mean(0), [0.45, 0.05], atol=0.01)
+
+
+def test_held_objects_reads_the_finger_pads():
+    left = np.array([[1, 0, 0], [1, 0, 0], [1, 0, 0], [0, 0, 0]], bool)
+    right = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 0], [0, 0, 0]], bool)
+    held = held_objects(left, right)
+    assert held.tolist() == [[True, False, False], [True, True, False], [False] * 3, [False] * 3]
 
 
 def test_reset_mask_leaves_other_worlds_bit_identical(env: BatchedEnv):

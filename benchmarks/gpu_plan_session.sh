@@ -16,7 +16,7 @@
 # Several stages may be given in one call: bash benchmarks/gpu_plan_session.sh train-bg oracle-cubes
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD:${PYTHONPATH:-} PYTHONUNBUFFERED=1 FWM_PROGRESS=1
-OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"; D=/tmp/fwm-plan; mkdir -p $D
+. "$(dirname "$0")/gpu_out.sh"; D=/tmp/fwm-plan; mkdir -p $D
 DEV=${DEV:-cuda}
 log() { echo "[$(date +%T)] $*" | tee -a "$OUT/session.log"; }
 fwm() { python -m fwm "$@"; }
@@ -76,5 +76,7 @@ for stage in "${@:-throughput}"; do
         | grep -v '^Module ' | tee -a "$OUT/session.log" ;;
     *) log "unknown stage $stage"; exit 2 ;;
   esac
+  bundle
 done
 log "done; $(nvidia-smi --query-gpu=memory.used --format=csv,noheader 2>/dev/null)"
+bundle

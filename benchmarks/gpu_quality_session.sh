@@ -17,7 +17,7 @@
 # $OUT after every stage. The pipeline lives in /tmp/fwm-q (kept between calls of one machine).
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD:${PYTHONPATH:-} PYTHONUNBUFFERED=1 FWM_PROGRESS=1
-OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"; Q=/tmp/fwm-q; mkdir -p $Q
+. "$(dirname "$0")/gpu_out.sh"; Q=/tmp/fwm-q; mkdir -p $Q
 DEADLINE=${DEADLINE:-560}; DEV=${DEV:-cuda}
 OVERRIDES=${OVERRIDES:-collect.worlds=8192 train.ensemble=5 train.epochs=25 train.lr=5e-4
   train.precision=tf32 evaluate.episodes=256 evaluate.examples=200 evaluate.worlds=512
@@ -74,6 +74,7 @@ for stage in "$@"; do
       done ;;
     *) log "unknown stage $stage"; exit 2 ;;
   esac
-  copy_outputs
+  copy_outputs; bundle
 done
 log "done; GPU memory used $(nvidia-smi --query-gpu=memory.used --format=csv,noheader 2>/dev/null)"
+bundle

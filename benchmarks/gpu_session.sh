@@ -14,7 +14,7 @@
 # Model quality at scale is benchmarks/gpu_quality_session.sh (the whole fwm pipeline).
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD:${PYTHONPATH:-} PYTHONUNBUFFERED=1
-OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+. "$(dirname "$0")/gpu_out.sh"
 log() { echo "[$(date +%T)] $*" | tee -a "$OUT/session.log"; }
 run() { "$@" 2>&1 | tr '\r' '\n' | grep -v '^Module \|it/s\]$' | tee -a "$OUT/session.log"; }
 log "$(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader)"
@@ -46,5 +46,7 @@ for stage in "${@:-throughput}"; do
         --precisions fp32 tf32 bf16-autocast --compile --out "$OUT/train_throughput_gpu.json" ;;
     *) log "unknown stage $stage"; exit 2 ;;
   esac
+  bundle
 done
 log "done; GPU memory used $(nvidia-smi --query-gpu=memory.used --format=csv,noheader)"
+bundle

@@ -128,7 +128,7 @@ class OracleModel:
     def _rest_height(self, z: torch.Tensor, xy: torch.Tensor, held: torch.Tensor) -> torch.Tensor:
         """Centre height ``(M, B, 1)`` of the held block placed at ``xy`` (broadcast over K)."""
         hold = held.to(z.dtype).unsqueeze(-1)  # (M, B, K, 1)
-        half_held = (z[..., 4:7] * hold).sum(-2, keepdim=True)  # (M, B, 1, 3)
+        half_held = (z[..., 4:7] * hold).amax(-2, keepdim=True)  # (M, B, 1, 3); 2 if pinched
         gap = (xy - z[..., 0:2]).abs() - (z[..., 4:6] + half_held[..., :2])
         under = (gap < -CONTACT_OVERLAP / UNIT).all(-1) & ~held
         tops = torch.where(under, z[..., 2] + z[..., 6], torch.zeros_like(z[..., 2]))

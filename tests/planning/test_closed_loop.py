@@ -1,5 +1,6 @@
-"""Closed-loop planning in the simulator with the oracle: stack4 is built, success means goal
-and rest, and a decision split over two Ray workers chooses exactly the unsharded action."""
+"""Closed-loop planning in the simulator with the oracle: stack4 (Algorithm 1) and a Shapes
+roof (Algorithm 2) are built, success means goal and rest, and a decision split over two Ray
+workers chooses exactly the unsharded action."""
 
 import numpy as np
 import pytest
@@ -52,6 +53,27 @@ def test_oracle_builds_stack4_in_the_simulator() -> None:
                                    0.105, atol=0.005)  # top cube of a 4-stack
     assert result.heatmap.shape == (GRID, GRID) and len(result.latencies) >= 6
     assert set(REASONS) >= {e["reason"] for e in result.episodes}
+
+
+def test_oracle_builds_a_shapes_structure_with_algorithm_2() -> None:
+    """(~8 s on 2 CPU cores.) The sequential heuristic in physics: goals and the placement order
+    from the expert twin, then the oracle planner builds 2b2r (a roof on two cubes side by side)
+    in two worlds."""
+    env = BatchedEnv(EnvConfig(env="shapes", nworld=2, seed=2))
+    task = get_task("shapes", "2b2r")
+    qpos = env.sample_placements(2)
+    active = np.ones(2, bool)
+    goals = expert_goals(env, task, qpos, active, seed=0, observer=None, oracle=True)
+    assert goals.ok.all()
+    model = OracleModel(pick_radius=oracle_pick_radius(GRID))
+    cfg = SearchConfig(grid=GRID, heuristic=search_heuristic("shapes", "fwm"))
+    assert cfg.heuristic == "sequential"
+    result = plan_round(env, task, model, local_decider(model), cfg, qpos, goals, active, None)
+    assert [e["reason"] for e in result.episodes] == ["success", "success"]
+    pos, quat = env.object_poses()
+    assert goal_reached(task, env.kinds, pos, quat, env.held).all() and blocks_at_rest(env).all()
+    for e, n in zip(result.episodes, goals.actions, strict=True):
+        assert e["actions"] <= n + 4 and e["heuristic"][-1] < 1.0
 
 
 def _states(seed: int) -> tuple[OracleObservation, OracleObservation, torch.Tensor]:

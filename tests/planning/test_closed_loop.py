@@ -28,10 +28,9 @@ from sim.tasks import get_task, goal_reached
 GRID = 50
 
 
-@pytest.mark.slow
 def test_oracle_builds_stack4_in_the_simulator() -> None:
-    """(~80-130 s on 2 CPU cores.) Two worlds: goals from the expert twin, then the oracle
-    planner in physics."""
+    """(~8 s on 2 CPU cores with plain MuJoCo.) Two worlds: goals from the expert twin, then the
+    oracle planner in physics."""
     env = BatchedEnv(EnvConfig(nworld=2, seed=1))
     task = get_task("cubes", "stack4")
     qpos = env.sample_placements(2)

@@ -13,8 +13,9 @@
 #   experts       optimal expert, 21 tasks x $EPISODES episodes, on MJWarp (solver_sweep.py)
 #   oracle        oracle closed loop, 5 Cubes tasks x $ORACLE_EPISODES episodes
 #   wait          wait for the pipeline until it ends or the call has run $DEADLINE s
-# Progress is timestamped in $OUT/session.log; the pipeline's log and outputs are copied to
-# $OUT after every stage. The pipeline lives in /tmp/fwm-q (kept between calls of one machine).
+# Progress is timestamped in session.log; the pipeline's log and small outputs are copied beside
+# it after every stage and come back as $OUT/results.tgz (benchmarks/gpu_out.sh). The pipeline
+# lives in /tmp/fwm-q (kept between calls of one machine).
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD:${PYTHONPATH:-} PYTHONUNBUFFERED=1 FWM_PROGRESS=1
 . "$(dirname "$0")/gpu_out.sh"; Q=/tmp/fwm-q; mkdir -p $Q

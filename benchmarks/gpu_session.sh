@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# One GPU session of the simulation core; results go to $OUT (the device tool brings them back).
+# One GPU session of the simulation core; results come back as $OUT/results.tgz (gpu_out.sh).
 # Run on the device machine from the repo root after the offline wheels are unpacked into
 # /tmp/site (see benchmarks/RESULTS.md):  bash benchmarks/gpu_session.sh STAGE [STAGE ...]
 # Every stage fits one device call (≤ 10 min) and runs to its end: no stage is cut by a
 # timeout shorter than its start-up (MJWarp's first primitive at 8,192 worlds takes up to
-# 2 minutes with an empty kernel cache). Timestamped progress goes to $OUT/session.log.
+# 2 minutes with an empty kernel cache). Timestamped progress goes to session.log.
 #   throughput        physics world-steps/s at 1,024-8,192 worlds (sim_throughput.py)
 #   cubes             optimal expert, every Cubes task, 100 episodes each
 #   shapes-train      optimal expert, Shapes training tasks;  shapes-zero_shot: the others

@@ -3,8 +3,9 @@
 # Run from the repo root on the device machine. Stages that simulate need the offline wheels
 # unpacked into /tmp/site (benchmarks/RESULTS.md, "GPU how-to"); `throughput` needs only torch
 # (+ tqdm from .whl). Timestamped progress in session.log; every benchmark writes its JSON beside
-# it as it goes, all back as $OUT/results.tgz after every stage (benchmarks/gpu_out.sh); plan directories, datasets and runs stay in /tmp/fwm-plan (they persist
-# between the calls of one warm machine, so a killed stage resumes in the next call).
+# it as it goes, all back as $OUT/results.tgz after every stage (benchmarks/gpu_out.sh); plan
+# directories, datasets and runs stay in /tmp/fwm-plan (they persist between the calls of one
+# warm machine, so a killed stage resumes in the next call).
 #   bash benchmarks/gpu_plan_session.sh throughput      # decision latency table
 #   bash benchmarks/gpu_plan_session.sh train-bg        # collect + train in the background
 #   bash benchmarks/gpu_plan_session.sh oracle-cubes    # oracle closed loop, 5 Cubes tasks

@@ -341,20 +341,17 @@ class BatchedEnv:
 
     def _held_bottom_offset(self, held: np.ndarray) -> np.ndarray:
         """TCP height above the lowest point of the held blocks, per world (0 when empty)."""
-        pos, quat = self.object_poses()
-        tcp = self.tcp_position()
-        out = np.zeros(self.nworld)
         w, o = np.nonzero(held)
         if len(w) == 0:
-            return out
+            return np.zeros(self.nworld)
+        pos, quat = self.object_poses()
         corners = np.stack(np.meshgrid([-1, 1], [-1, 1], [-1, 1]), -1).reshape(8, 3)
         local = corners[None] * self.sizes[o][:, None, :] / 2
         rot = quat_to_mat(quat[w, o])
         bottom = pos[w, o, 2] + np.einsum("nij,nkj->nki", rot, local)[..., 2].min(axis=1)
         lowest = np.full(self.nworld, np.inf)
         np.minimum.at(lowest, w, bottom)
-        out[np.unique(w)] = tcp[np.unique(w), 2] - lowest[np.unique(w)]
-        return out
+        return np.where(np.isfinite(lowest), self.tcp_position()[:, 2] - lowest, 0.0)
 
     def step(self, xy: np.ndarray, active: np.ndarray | None = None) -> StepResult:
         """Execute one pick or place primitive in every world.

@@ -10,7 +10,7 @@ episode ends); every world runs episodes of one task of :mod:`sim.tasks`.
   ``BatchedEnv.step``, the gripper's state picks the primitive: a **pick** at (x, y) when the hand
   is empty, a **place** when it holds an object. One step is one whole primitive (~1 s of
   physics). ``gymnasium.wrappers.vector.RescaleAction`` maps it to [-1, 1] if wanted.
-* **Observation**: a ``Dict``; ``held`` (nobj,) int8 (the object in the hand: which primitive
+* **Observation**: a ``Dict``; ``held`` (nobj,) int8 (the objects in the hand: which primitive
   comes next) always, plus the groups named in ``obs``:
 
   - ``"state"``: ground truth, ``pos`` (nobj, 3) float32 bounding-box centres [m] and ``quat``

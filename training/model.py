@@ -283,21 +283,16 @@ class GNNLayer(nn.Module):
         self.node_norm = layers.layer_norm(h)
         self.node_fc2 = layers.linear(h, d)
 
-    def _edge_hidden(self, parts: list[torch.Tensor]) -> torch.Tensor:
-        """ReLU(LN(first edge layer)) of the concatenated, broadcast edge inputs."""
-        return F.relu(self.edge_norm(self.edge_fc1.split(parts)))
-
     def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         k = z.shape[-2]
         a_node = a.unsqueeze(-2)  # (*lead, B, 1, A)
-        act = [a_node] if self.edge_actions else []
         # hidden[..., i, j, :] belongs to the edge j → i: source z_j varies along dim -2.
-        edge_act = [a_node.unsqueeze(-2)] if self.edge_actions else []  # (*lead, B, 1, 1, A)
-        hid = self._edge_hidden([z.unsqueeze(-3), z.unsqueeze(-2), *edge_act])  # (.., K, K, H)
-        # Σ_{j≠i}: the sum over all sources minus the self-edge, which is recomputed from z
-        # rather than read off the diagonal, so a compiled graph fuses LayerNorm, ReLU and the
-        # sum and never writes the (K, K, H) edge tensor.
-        hid_sum = hid.sum(dim=-2) - self._edge_hidden([z, z, *act])
+        parts = [z.unsqueeze(-3), z.unsqueeze(-2)]
+        if self.edge_actions:
+            parts.append(a_node.unsqueeze(-2))  # (*lead, B, 1, 1, A)
+        hid = F.relu(self.edge_norm(self.edge_fc1.split(parts)))  # (*lead, B, K, K, H)
+        # Σ_{j≠i}: sum over all sources minus the self-edge on the diagonal.
+        hid_sum = hid.sum(dim=-2) - hid.diagonal(dim1=-3, dim2=-2).transpose(-1, -2)
         agg = self.edge_fc2.split([hid_sum], bias_scale=float(k - 1))  # Σ_{j≠i} e_ji
         n = F.relu(self.node_norm(self.node_fc1.split([z, a_node, agg])))
         return self.node_fc2(n)

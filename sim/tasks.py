@@ -400,7 +400,9 @@ def upright(kinds, quat: np.ndarray) -> np.ndarray:
 
 
 class _Geometry:
-    """Pairwise and triple-wise predicate matrices of a batch of world states."""
+    """Pairwise predicate matrices of a batch of world states, and the triple-wise ones
+    (midpoint, collinear, parallel) computed only for the (world, assignment) pairs that the
+    pairwise ones still allow."""
 
     def __init__(self, kinds, pos, quat, held):
         pos = np.asarray(pos, dtype=np.float64)
@@ -420,46 +422,56 @@ class _Geometry:
         self.above = (d[..., 2] >= ON_MIN_DZ) & (np.abs(gap) <= CONTACT_GAP) & overlap
         self.on = self.above & (dist_xy <= STACK_XY_TOL)
         self.side = (np.abs(d[..., 2]) < SIDE_MAX_DZ) & (np.linalg.norm(d, axis=-1) < SIDE_MAX_DIST)
-        xy = self.xy
-        mid = 0.5 * (xy[:, None, :, None, :] + xy[:, None, None, :, :])  # (W, 1, a, b, 2)
-        self.mid = np.linalg.norm(xy[:, :, None, None, :] - mid, axis=-1) <= STACK_XY_TOL
-        # collinear[a, b, c]: b strictly between a and c, within ROW_TOL of the line a-c.
-        v = xy[:, None, None, :, :] - xy[:, :, None, None, :]  # c - a, (W, a, 1, c, 2)
-        w = xy[:, None, :, None, :] - xy[:, :, None, None, :]  # b - a, (W, a, b, 1, 2)
-        vv = np.maximum(np.sum(v * v, axis=-1), 1e-12)
-        t = np.sum(w * v, axis=-1) / vv
-        cross = np.abs(w[..., 0] * v[..., 1] - w[..., 1] * v[..., 0]) / np.sqrt(vv)
-        self.col = (t > 0.0) & (t < 1.0) & (cross <= ROW_TOL)
 
-    def relation(self, rel: Relation, a: np.ndarray) -> np.ndarray:
-        """(W, P) truth of a relation for P assignments ``a`` (P, nparts) of objects to parts."""
+    def _mid(self, w, u, a, b):
+        """(Q,) bool: object u's centre is within STACK_XY_TOL of the midpoint of a and b."""
+        xy = self.xy
+        return np.linalg.norm(xy[w, u] - 0.5 * (xy[w, a] + xy[w, b]), axis=-1) <= STACK_XY_TOL
+
+    def _collinear(self, w, a, b, c):
+        """(Q,) bool: b lies strictly between a and c, within ROW_TOL of the line a-c."""
+        xy = self.xy
+        v, u = xy[w, c] - xy[w, a], xy[w, b] - xy[w, a]
+        vv = np.maximum(np.sum(v * v, axis=-1), 1e-12)
+        t = np.sum(u * v, axis=-1) / vv
+        cross = np.abs(u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]) / np.sqrt(vv)
+        return (t > 0.0) & (t < 1.0) & (cross <= ROW_TOL)
+
+    def _parallel(self, w, a, b, c, e):
+        """(Q,) bool: the offsets b - a and e - c agree within PARALLEL_TOL."""
+        xy = self.xy
+        dv = (xy[w, b] - xy[w, a]) - (xy[w, e] - xy[w, c])
+        return np.linalg.norm(dv, axis=-1) <= PARALLEL_TOL
+
+    @staticmethod
+    def _where(ok, fn, c):
+        """(W, P) bool: ``fn(w, *objects)`` on the pairs where ``ok`` holds, False elsewhere."""
+        w, q = np.nonzero(ok)
+        out = np.zeros_like(ok)
+        out[w, q] = fn(w, *(ci[q] for ci in c))
+        return out
+
+    def relation(self, rel: Relation, a: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """(W, P) truth of a relation for P assignments ``a`` (P, nparts) of objects to parts,
+        on the pairs where ``ok`` (W, P) holds (False elsewhere)."""
         c = [a[:, i] for i in rel.parts]
         if rel.name == "table":
-            return self.table[:, c[0]]
+            return ok & self.table[:, c[0]]
         if rel.name == "on":
-            return self.on[:, c[0], c[1]]
+            return ok & self.on[:, c[0], c[1]]
         if rel.name == "on2":
-            return (
-                self.above[:, c[0], c[1]]
-                & self.above[:, c[0], c[2]]
-                & self.mid[:, c[0], c[1], c[2]]
-            )
+            pre = ok & self.above[:, c[0], c[1]] & self.above[:, c[0], c[2]]
+            return self._where(pre, self._mid, c)
         if rel.name == "pair_on":
-            return (
-                self.above[:, c[0], c[2]]
-                & self.above[:, c[1], c[2]]
-                & self.mid[:, c[2], c[0], c[1]]
-            )
+            pre = ok & self.above[:, c[0], c[2]] & self.above[:, c[1], c[2]]
+            return self._where(pre, self._mid, [c[2], c[0], c[1]])
         if rel.name == "side":
-            return self.side[:, c[0], c[1]]
+            return ok & self.side[:, c[0], c[1]]
         if rel.name == "row":
-            return (
-                self.side[:, c[0], c[1]] & self.side[:, c[1], c[2]] & self.col[:, c[0], c[1], c[2]]
-            )
+            pre = ok & self.side[:, c[0], c[1]] & self.side[:, c[1], c[2]]
+            return self._where(pre, self._collinear, c)
         if rel.name == "parallel":
-            xy = self.xy
-            dv = (xy[:, c[1]] - xy[:, c[0]]) - (xy[:, c[3]] - xy[:, c[2]])
-            return np.linalg.norm(dv, axis=-1) <= PARALLEL_TOL
+            return self._where(ok, self._parallel, c)
         raise ValueError(f"unknown relation {rel.name!r}")
 
 
@@ -494,10 +506,12 @@ def _reached(task: Task, kinds, geo: _Geometry) -> np.ndarray:
     if a.shape[0] == 0:
         return np.zeros(nworld, dtype=bool)
     ok = np.all(geo.ok[:, a], axis=-1)  # (W, P)
-    for rel in task.relations:
+    # Relations read off the pairwise matrices first: they leave few pairs for the float work
+    # of ``parallel`` (the relative order of the rest is kept).
+    for rel in sorted(task.relations, key=lambda r: r.name == "parallel"):
         if not ok.any():
             break
-        ok &= geo.relation(rel, a)
+        ok = geo.relation(rel, a, ok)
     return ok.any(axis=1)
 
 

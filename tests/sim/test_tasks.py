@@ -341,3 +341,20 @@ def test_vectorised_many_worlds():
     got = goal_reached(t, kinds, pos, quat, held)
     assert got.shape == (nworld,)
     assert got.tolist() == (~odd).tolist()
+
+
+@pytest.mark.parametrize("env,name", ALL_TASKS)
+def test_batched_goal_checks_equal_one_world_at_a_time(env, name):
+    """Relations are checked only on the (world, assignment) pairs still standing: a batch of
+    goals jittered by 0-4 cm gives each world the answer it gets alone."""
+    task, kinds = get_task(env, name), BLOCK_SETS[env]
+    rng = np.random.default_rng(0)
+    pos, quat, held = goal_state(task, kinds)
+    noise = rng.choice([0.0, 0.002, 0.005, 0.01, 0.04], size=(60, 1, 1))
+    pos = pos[None] + noise * rng.standard_normal((60, *pos.shape))
+    quat, held = np.repeat(quat[None], 60, axis=0), np.repeat(held[None], 60, axis=0)
+    got = goal_reached(task, kinds, pos, quat, held)
+    alone = [goal_reached(task, kinds, pos[w:w + 1], quat[w:w + 1], held[w:w + 1])[0]
+             for w in range(60)]
+    assert got.tolist() == alone
+    assert got.any() and not got.all()

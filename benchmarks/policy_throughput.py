@@ -1,0 +1,95 @@
+"""Per-step host cost of collection's "policy" stage against the number of worlds.
+
+Collection's ``policy`` stage (``sim.runner.EpisodeRunner``: the policy's ``act`` and the goal
+checks after every primitive) runs on the host for all worlds at once. This times its parts on
+real states, the frames of a transitions dataset (``--data``; object positions and in-hand
+flags, upright orientations) tiled to W worlds, median of ``--repeats`` after one warm-up:
+
+- ``act``: the data policy of the dataset's environment (``sim.experts.make_policy``);
+- ``goal``: ``sim.tasks.goal_reached`` for the first task of the split;
+- ``zero_shot``: ``sim.tasks.zero_shot_reached``, the check that drops training episodes
+  which build a zero-shot structure by chance.
+
+Prints a table and writes JSON.
+
+    python benchmarks/policy_throughput.py --data runs/tiny/data/train --worlds 1024 8192 \\
+        --out r.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from dataset.format import open_dataset
+from sim.experts import make_policy
+from sim.tasks import default_kinds, goal_reached, tasks_for, zero_shot_reached
+
+
+def timed(fn: Callable[[], object], repeats: int) -> float:
+    """Median wall time [ms] of ``fn`` over ``repeats`` calls after one warm-up."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def states(data: str, worlds: int, seed: int) -> tuple[str, np.ndarray, np.ndarray]:
+    """The dataset's environment and ``worlds`` of its frames (positions, in-hand flags)."""
+    ds = open_dataset(data)
+    arrays = [ds.read_shard(int(e["index"]), ("positions", "in_hand")) for e in ds.shards]
+    pos = np.concatenate([a["positions"] for a in arrays]).astype(np.float64)
+    held = np.concatenate([a["in_hand"] for a in arrays])
+    idx = np.random.default_rng(seed).integers(0, len(pos), worlds)
+    return ds.env, pos[idx], held[idx]
+
+
+def measure(data: str, worlds: int, repeats: int, seed: int) -> dict:
+    """One row: the stage's parts at ``worlds`` worlds [ms per step]."""
+    env, pos, held = states(data, worlds, seed)
+    kinds = default_kinds(env)
+    quat = np.zeros((*pos.shape[:2], 4))
+    quat[..., 0] = 1.0
+    task = tasks_for(env, "train")[0]
+    policy = make_policy("data", task, kinds, worlds, np.random.default_rng(seed))
+    row = dict(env=env, worlds=worlds,
+               act_ms=timed(lambda: policy.act(pos, quat, held), repeats),
+               goal_ms=timed(lambda: goal_reached(task, kinds, pos, quat, held), repeats),
+               zero_shot_ms=timed(lambda: zero_shot_reached(env, kinds, pos, quat, held),
+                                  repeats))
+    row["total_ms"] = row["act_ms"] + row["goal_ms"] + row["zero_shot_ms"]
+    return row
+
+
+def main() -> None:
+    """Parse arguments, measure every world count, print the table, write the JSON."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, help="a transitions dataset (its frames' states)")
+    p.add_argument("--worlds", type=int, nargs="+", default=[1024, 8192])
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="policy_throughput.json")
+    args = p.parse_args()
+    rows = [measure(args.data, w, args.repeats, args.seed) for w in args.worlds]
+    print("| env | worlds | act ms | goal ms | zero-shot ms | total ms |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    for r in rows:
+        print(f"| {r['env']} | {r['worlds']} | {r['act_ms']:.1f} | {r['goal_ms']:.1f} | "
+              f"{r['zero_shot_ms']:.1f} | {r['total_ms']:.1f} |")
+    meta = dict(host=platform.node(), python=platform.python_version(),
+                date=time.strftime("%Y-%m-%d"), args=vars(args))
+    with open(args.out, "w") as f:
+        json.dump(dict(meta=meta, rows=rows), f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -50,7 +50,8 @@ class CollectConfig:
     examples: int | None = option(None, help="number of ranking examples (--ranking)")
     shard_size: int | None = option(
         None, cli=False, help="transitions, episodes or examples per shard; None: "
-        "max(5000, 50 x worlds) transitions, max(100, worlds) episodes, 100 examples")
+        "max(5000, worlds x the longest episode) transitions, max(100, worlds) episodes, "
+        "100 examples")
     tasks: tuple[str, ...] = option((), help="tasks of the split to use (default: all)")
     worlds: int = option(16, help="worlds per worker, simulated in lockstep")
     seed: int = option(0, help="seed of the run (each shard derives its own)")
@@ -121,8 +122,10 @@ def validate(cfg: CollectConfig) -> CollectConfig:
         check_min(name, getattr(cfg, name), 1)
     check_min("candidates", cfg.candidates, 2)
     check_min(cfg.unit, cfg.total, 1)
-    if cfg.shard_size is None:
-        cfg.shard_size = {"transitions": max(5000, 50 * cfg.worlds),
+    if cfg.shard_size is None:  # transitions: one longest episode per world, so that on a
+        # GPU with thousands of worlds a shard is written while the next one is simulated
+        longest = max(t.max_actions for t in selected_tasks(cfg))
+        cfg.shard_size = {"transitions": max(5000, cfg.worlds * longest),
                           "episodes": max(100, cfg.worlds), "examples": 100}[cfg.unit]
     check_min("shard size", cfg.shard_size, 1)
     require(bool(cfg.eps) and all(e > 0 for e in cfg.eps),

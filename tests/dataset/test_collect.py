@@ -23,7 +23,10 @@ def test_shards_have_fixed_sizes_and_seeds():
     assert len({tuple(shard_seeds(0, i, 2)) for i in range(50)}) == 50
     assert shard_seeds(1, 0, 2) != shard_seeds(0, 0, 2)
     auto = validate(CollectConfig(transitions=10, worlds=1000))
-    assert auto.shard_size == 50_000
+    assert auto.shard_size == 10_000  # one longest Cubes episode (10 actions) per world
+    one_task = validate(CollectConfig(env="shapes", tasks=("1b1b1r",), transitions=10,
+                                      worlds=1000))
+    assert one_task.shard_size == 6_000  # 1b1b1r: at most 6 actions
 
 
 @pytest.mark.parametrize(("kwargs", "needle"), [

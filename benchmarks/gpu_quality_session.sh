@@ -8,6 +8,7 @@
 # tqdm (the first call, while it carries the pack's first part). Stages, several per call allowed:
 #   torch         compiled training step and fp32-compiled decision latency (torch only)
 #   cold          collect_throughput.py, 8,192 worlds, empty kernel cache (start-up + rate)
+#   warm          the same in a new process, kernel cache filled by `cold` (warm start-up)
 #   pipeline-bg   fwm pipeline --preset cubes-paper (+ $OVERRIDES) in the background
 #   wait-collect  wait until the pipeline's collect step has finished
 #   experts       optimal expert, 21 tasks x $EPISODES episodes, on MJWarp (solver_sweep.py)
@@ -46,9 +47,9 @@ for stage in "$@"; do
       python benchmarks/plan_throughput.py --device $DEV --members 5 20 --objects 6 --grid 100 \
         --precisions fp32 --compile fp32 --repeats 5 --out "$OUT/plan_throughput_compile.json" \
         2>&1 | grep -v 'Warning\|check(' | tee -a "$OUT/session.log" ;;
-    cold)
+    cold|warm)  # issue 10's goal: 200k transitions in <= 2 min, start-up included
       python benchmarks/collect_throughput.py --device $DEV --worlds 8192 \
-        --transitions ${COLD_TRANSITIONS:-40960} --out "$OUT/collect_cold_8192.json" 2>&1 \
+        --transitions ${COLLECT_TRANSITIONS:-204800} --out "$OUT/collect_${stage}_8192.json" 2>&1 \
         | tr '\r' '\n' | grep -v '^Module \|it/s\]$' | tee -a "$OUT/session.log" ;;
     pipeline-bg)
       # shellcheck disable=SC2086

@@ -129,9 +129,13 @@ def expert(args: argparse.Namespace, variant: tuple, env_name: str,
     dofs = (env.index.obj_qvel[:, None] + np.arange(3)[None]).reshape(-1)
     success, unstable = np.zeros(env.nworld, bool), np.zeros(env.nworld, bool)
     settle = np.zeros(env.nworld)
+    t0, step = time.perf_counter(), 0
     while runner.active.any():
         moving = runner.active.copy()
         report = runner.step()
+        step += 1
+        print(f"  {env_name} expert step {step}: {int(runner.active.sum())} of {env.nworld} "
+              f"worlds running, {time.perf_counter() - t0:.0f} s", flush=True)
         speed_ = np.linalg.norm(env.qvel.cpu().numpy()[:, dofs].reshape(env.nworld, -1, 3), axis=-1)
         resting = (moving & ~report.unstable)[:, None] & ~env.held  # held blocks ride the arm
         settle = np.maximum(settle, np.where(resting, speed_, 0.0).max(axis=1))
@@ -173,6 +177,12 @@ def main() -> None:
         args.tasks = [f"{e}:{t.name}" for e in ("cubes", "shapes")
                       for split in ("train", "zero_shot") for t in tasks_for(e, split)]
     rows = []
+
+    def save() -> None:  # after every env, so a run cut short keeps what it measured
+        with open(args.out, "w") as f:
+            json.dump(dict(device=args.device, backend=args.backend, args=vars(args), rows=rows),
+                      f, indent=2)
+
     for text in args.variants:
         variant = parse_variant(text)
         t0 = time.perf_counter()
@@ -180,14 +190,15 @@ def main() -> None:
                    speed=[bench_env(env_config(args, variant, n), args.primitives)
                           for n in args.nworld],
                    slip=carry_slip(args, variant, args.slip_worlds) if args.slip_worlds else {},
-                   expert=[e for env, names in by_env(args.tasks).items()
-                           for e in expert(args, variant, env, names)])
-        row["wall_s"] = time.perf_counter() - t0
+                   expert=[])
         rows.append(row)
+        for env, names in by_env(args.tasks).items():
+            row["expert"] += expert(args, variant, env, names)
+            row["wall_s"] = time.perf_counter() - t0
+            save()
+        row["wall_s"] = time.perf_counter() - t0
         print_row(row, flush=True)
-        with open(args.out, "w") as f:
-            json.dump(dict(device=args.device, backend=args.backend, args=vars(args), rows=rows),
-                      f, indent=2)
+        save()
 
 
 def print_row(row: dict, flush: bool = False) -> None:

@@ -48,8 +48,8 @@ for stage in "$@"; do
         --precisions fp32 --compile fp32 --repeats 5 --out "$OUT/plan_throughput_compile.json" \
         2>&1 | grep -v 'Warning\|check(' | tee -a "$OUT/session.log" ;;
     cold|warm)  # issue 10's goal: 200k transitions in <= 2 min, start-up included
-      python benchmarks/collect_throughput.py --device $DEV --worlds 8192 \
-        --transitions ${COLLECT_TRANSITIONS:-204800} --out "$OUT/collect_${stage}_8192.json" 2>&1 \
+      python benchmarks/collect_throughput.py --device $DEV --worlds ${COLLECT_WORLDS:-8192} \
+        --transitions ${COLLECT_TRANSITIONS:-204800} --out "$OUT/collect_${stage}.json" 2>&1 \
         | tr '\r' '\n' | grep -v '^Module \|it/s\]$' | tee -a "$OUT/session.log" ;;
     pipeline-bg)
       # shellcheck disable=SC2086

@@ -21,26 +21,15 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import statistics
 import time
-from collections.abc import Callable
 
 import numpy as np
+import torch
+from plan_throughput import timed  # this folder's script, on sys.path when run
 
 from dataset.format import open_dataset
 from sim.experts import make_policy
 from sim.tasks import default_kinds, goal_reached, tasks_for, zero_shot_reached
-
-
-def timed(fn: Callable[[], object], repeats: int) -> float:
-    """Median wall time [ms] of ``fn`` over ``repeats`` calls after one warm-up."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
 
 
 def states(data: str, worlds: int, seed: int) -> tuple[str, np.ndarray, np.ndarray]:
@@ -61,11 +50,12 @@ def measure(data: str, worlds: int, repeats: int, seed: int) -> dict:
     quat[..., 0] = 1.0
     task = tasks_for(env, "train")[0]
     policy = make_policy("data", task, kinds, worlds, np.random.default_rng(seed))
+    cpu = torch.device("cpu")
     row = dict(env=env, worlds=worlds,
-               act_ms=timed(lambda: policy.act(pos, quat, held), repeats),
-               goal_ms=timed(lambda: goal_reached(task, kinds, pos, quat, held), repeats),
-               zero_shot_ms=timed(lambda: zero_shot_reached(env, kinds, pos, quat, held),
-                                  repeats))
+               act_ms=timed(lambda: policy.act(pos, quat, held), cpu, repeats)[0],
+               goal_ms=timed(lambda: goal_reached(task, kinds, pos, quat, held), cpu, repeats)[0],
+               zero_shot_ms=timed(lambda: zero_shot_reached(env, kinds, pos, quat, held), cpu,
+                                  repeats)[0])
     row["total_ms"] = row["act_ms"] + row["goal_ms"] + row["zero_shot_ms"]
     return row
 

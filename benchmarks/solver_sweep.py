@@ -194,7 +194,6 @@ def main() -> None:
         rows.append(row)
         for env, names in by_env(args.tasks).items():
             row["expert"] += expert(args, variant, env, names)
-            row["wall_s"] = time.perf_counter() - t0
             save()
         row["wall_s"] = time.perf_counter() - t0
         print_row(row, flush=True)

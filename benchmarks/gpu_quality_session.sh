@@ -11,9 +11,11 @@
 #   warm          the same in a new process, kernel cache filled by `cold` (warm start-up)
 #   pipeline-bg   fwm pipeline --preset cubes-paper (+ $OVERRIDES) in the background
 #   wait-collect  wait until the pipeline's collect step has finished
-#   experts       optimal expert, 21 tasks x $EPISODES episodes, on MJWarp (solver_sweep.py)
+#   experts-bg    optimal expert, 21 tasks x $EPISODES episodes, on MJWarp (solver_sweep.py), in
+#                 the background (its correctness, not its speed, is measured: it may share the GPU)
 #   oracle        oracle closed loop, 5 Cubes tasks x $ORACLE_EPISODES episodes
-#   wait          wait for the pipeline until it ends or the call has run $DEADLINE s
+#   wait          wait for the pipeline (and experts-bg, if started) until they end or the call
+#                 has run $DEADLINE s
 # Progress is timestamped in session.log; the pipeline's log and small outputs are copied beside
 # it after every stage and come back as $OUT/results.tgz (benchmarks/gpu_out.sh). The pipeline
 # lives in /tmp/fwm-q (kept between calls of one machine).
@@ -21,14 +23,23 @@ set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD:${PYTHONPATH:-} PYTHONUNBUFFERED=1 FWM_PROGRESS=1
 . "$(dirname "$0")/gpu_out.sh"; Q=/tmp/fwm-q; mkdir -p $Q
 DEADLINE=${DEADLINE:-560}; DEV=${DEV:-cuda}
-OVERRIDES=${OVERRIDES:-collect.worlds=8192 train.ensemble=5 train.epochs=25 train.lr=5e-4
+OVERRIDES=${OVERRIDES:-collect.worlds=8192 train.ensemble=5 train.epochs=20 train.lr=5e-4
   train.precision=tf32 evaluate.episodes=256 evaluate.examples=200 evaluate.worlds=512
   plan.episodes=20 plan.worlds=20 plan.compile=true plan.memory_budget=17179869184}
 log() { echo "[$(date +%T)] $*" | tee -a "$OUT/session.log"; }
 step() { grep -a '^\[[0-9]/[0-9]\]\|^preset' $Q/pipeline.log 2>/dev/null | tail -1; }
+last() { tail -c 400 "$1" 2>/dev/null | tr '\r' '\n' | grep -a . | tail -1; }
+bg() {  # bg NAME COMMAND: COMMAND in its own process session (it outlives the call), logging to
+  # $Q/NAME.log and touching $Q/NAME.done when it ends
+  rm -f "$Q/$1.done"
+  ( setsid nohup bash -c "echo \"[\$(date +%T)] $1 starts\"; $2; \
+      echo \"[\$(date +%T)] $1 exit \$?\"; touch $Q/$1.done" >>"$Q/$1.log" 2>&1 & )
+}
+running() { [ -f "$Q/$1.log" ] && [ ! -f "$Q/$1.done" ]; }
 
 copy_outputs() {  # small files only: logs, configs, summaries, metrics, the report
-  cp $Q/pipeline.log "$OUT/pipeline.log" 2>/dev/null; [ -d $Q/run ] || return 0
+  cp $Q/pipeline.log "$OUT/pipeline.log" 2>/dev/null
+  grep -av '^Module ' $Q/experts.log >"$OUT/experts.log" 2>/dev/null; [ -d $Q/run ] || return 0
   (cd $Q/run && find . -name '*.json' -size -2M -o -name '*.md' -o -name '*.html' \
      -o -name '*.png' -size -3M -o -name 'events.out.tfevents*' -size -4M \
      | grep -v '/shards/\|/checkpoints/' | tar -cf - -T - 2>/dev/null) | (mkdir -p "$OUT/run" \
@@ -40,30 +51,27 @@ for stage in "$@"; do
   log "stage $stage"
   case $stage in
     torch)
-      python benchmarks/train_throughput.py --device $DEV --members 20 5 --batches 10 \
+      python benchmarks/train_throughput.py --device $DEV --members 20 --batches 10 \
         --warmup 2 --precisions tf32 bf16-autocast --compile \
         --out "$OUT/train_throughput_compile.json" 2>&1 | grep -v 'Warning\|check(' \
         | tee -a "$OUT/session.log"
-      python benchmarks/plan_throughput.py --device $DEV --members 5 20 --objects 6 --grid 100 \
-        --precisions fp32 --compile fp32 --repeats 5 --out "$OUT/plan_throughput_compile.json" \
+      python benchmarks/plan_throughput.py --device $DEV --members 1 20 --objects 6 --grid 100 \
+        --precisions fp32 --compile fp32 bf16 --repeats 5 --out "$OUT/plan_throughput_compile.json" \
         2>&1 | grep -v 'Warning\|check(' | tee -a "$OUT/session.log" ;;
     cold|warm)  # issue 10's goal: 200k transitions in <= 2 min, start-up included
       python benchmarks/collect_throughput.py --device $DEV --worlds ${COLLECT_WORLDS:-8192} \
         --transitions ${COLLECT_TRANSITIONS:-204800} --out "$OUT/collect_${stage}.json" 2>&1 \
         | tr '\r' '\n' | grep -v '^Module \|it/s\]$' | tee -a "$OUT/session.log" ;;
     pipeline-bg)
-      # shellcheck disable=SC2086
-      ( setsid nohup bash -c "echo \"[\$(date +%T)] pipeline starts\"; \
-          python -m fwm pipeline --preset cubes-paper --device $DEV --out $Q/run $OVERRIDES; \
-          echo \"[\$(date +%T)] pipeline exit \$?\"; touch $Q/done" >>$Q/pipeline.log 2>&1 & ) ;;
+      bg pipeline "python -m fwm pipeline --preset cubes-paper --device $DEV --out $Q/run \
+        $OVERRIDES" ;;
     wait-collect)
-      until grep -aq '^\[2/' $Q/pipeline.log || [ -f $Q/done ] || [ $SECONDS -ge $DEADLINE ]; do
-        sleep 5; done
+      until grep -aq '^\[2/' $Q/pipeline.log || ! running pipeline \
+        || [ $SECONDS -ge $DEADLINE ]; do sleep 5; done
       log "$(step)" ;;
-    experts)
-      python benchmarks/solver_sweep.py --device $DEV --variants fast --nworld --slip-worlds 0 \
-        --tasks all --episodes ${EPISODES:-100} --out "$OUT/expert_all_tasks.json" 2>&1 \
-        | grep -v '^Module ' | tee -a "$OUT/session.log" ;;
+    experts-bg)
+      bg experts "python benchmarks/solver_sweep.py --device $DEV --variants fast --nworld \
+        --slip-worlds 0 --tasks all --episodes ${EPISODES:-100} --out $OUT/expert_all_tasks.json" ;;
     oracle)
       python -m fwm plan oracle --env cubes --tasks train zero_shot \
         --episodes ${ORACLE_EPISODES:-100} --worlds ${ORACLE_EPISODES:-100} --grid ${ORACLE_GRID:-100} \
@@ -71,8 +79,8 @@ for stage in "$@"; do
         | tail -5 | tee -a "$OUT/session.log"
       cp $Q/oracle/summary.json "$OUT/oracle_cubes_summary.json" ;;
     wait)
-      until [ -f $Q/done ] || [ $SECONDS -ge $DEADLINE ]; do
-        sleep 15; log "$(step) | $(tail -c 400 $Q/pipeline.log | tr '\r' '\n' | grep -a . | tail -1)"
+      while { running pipeline || running experts; } && [ $SECONDS -lt $DEADLINE ]; do
+        sleep 15; log "$(step) | $(last $Q/pipeline.log) | experts: $(last $Q/experts.log)"
       done ;;
     *) log "unknown stage $stage"; exit 2 ;;
   esac

@@ -57,6 +57,7 @@ for stage in "$@"; do
         | tee -a "$OUT/session.log"
       python benchmarks/plan_throughput.py --device $DEV --members 1 20 --objects 6 --grid 100 \
         --precisions fp32 --compile fp32 bf16 --repeats 5 --out "$OUT/plan_throughput_compile.json" \
+        --profile "$OUT/decide_profile.txt" \
         2>&1 | grep -v 'Warning\|check(' | tee -a "$OUT/session.log" ;;
     cold|warm)  # issue 10's goal: 200k transitions in <= 2 min, start-up included
       python benchmarks/collect_throughput.py --device $DEV --worlds ${COLLECT_WORLDS:-8192} \

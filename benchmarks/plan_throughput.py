@@ -20,6 +20,7 @@ warm-up:
 Also exact matching (:func:`planning.matching.min_cost_assignment`) per problem for 6 x 6 and
 8 x 8 against scipy's ``linear_sum_assignment`` (CPU, one problem at a time), and on CUDA the
 memory high-water mark of a decision per 1k (candidate x member) pairs of one chunk.
+``--profile FILE`` appends the torch profiler's table of the last variant's decision.
 δ is set huge so every matched pair adds its distance: continuous values, no artificial ties.
 
     python benchmarks/plan_throughput.py --device cpu --members 1 2 --grid 20 --out r.json
@@ -129,6 +130,23 @@ def regret(values: torch.Tensor, choice: torch.Tensor) -> float:
     return float(((chosen - lo) / (hi - lo).clamp_min(1e-12)).mean())
 
 
+def profile(fn: Callable[[], object], device: torch.device, path: Path, title: str) -> None:
+    """Append to ``path`` the torch profiler's table of three calls of ``fn`` (after a
+    warm-up), ops and kernels sorted by device time: where a decision's time goes."""
+    fn()
+    _sync(device)
+    acts = [torch.profiler.ProfilerActivity.CPU]
+    if device.type == "cuda":
+        acts.append(torch.profiler.ProfilerActivity.CUDA)
+    with torch.profiler.profile(activities=acts) as prof:
+        for _ in range(3):
+            fn()
+        _sync(device)
+    key = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    with open(path, "a") as f:
+        f.write(f"{title} (3 calls)\n{prof.key_averages().table(sort_by=key, row_limit=25)}\n")
+
+
 def bench_decisions(args, device: torch.device, k: int, m: int) -> dict:
     ens = _ensemble(args, m, device)
     cfg = SearchConfig(grid=args.grid, memory_budget=args.memory_budget)
@@ -147,8 +165,10 @@ def bench_decisions(args, device: torch.device, k: int, m: int) -> dict:
     for precision, comp in variants:
         name = precision + ("+compile" if comp else "")
         model = EnsembleModel(ens, DELTA, precision=precision, compile=comp)
-        row[f"decide_{name}_ms"], _ = timed(_decide_fn(model, obs, goal_obs, cfg), device,
-                                            args.repeats)
+        fn = _decide_fn(model, obs, goal_obs, cfg)
+        row[f"decide_{name}_ms"], _ = timed(fn, device, args.repeats)
+        if args.profile and (precision, comp) == variants[-1]:
+            profile(fn, device, args.profile, f"K={k} M={m} decide {name}")
         got = _decide_fn(model, agree_obs, agree_goal, keep)()
         ref = got if ref is None else ref
         row[f"agree_{name}"] = float((got.index == ref.index).float().mean())
@@ -196,6 +216,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--run", default=None, help="a finished training run (default: random model)")
     p.add_argument("--data", default=None, help="dataset whose frames the agreement worlds use")
     p.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
+    p.add_argument("--profile", type=Path, default=None,
+                   help="append a torch profiler table of the last variant's decision here")
     args = p.parse_args(argv)
     if args.memory_budget is None:
         args.memory_budget = 2**34 if args.device == "cuda" else 2**30

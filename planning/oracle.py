@@ -18,8 +18,11 @@ Ideal primitives (``is_place`` decides, as in the environment):
   gripper, lifted to :data:`HELD_HEIGHT`. Nothing there: no change.
 - ``place(x, y)`` while holding: the held block is centred at ``(x, y)`` and rests on the
   highest top among the blocks its footprint overlaps (by more than :data:`CONTACT_OVERLAP`),
-  or on the table. The footprint, not the point, decides support, so a roof placed over the gap
-  between two cubes lands on them. Holding nothing: no change.
+  or on the table. The footprint, not the point, decides support, so a roof placed over the
+  gap between two cubes lands on them. Two blocks held in a pinch
+  (:func:`sim.env.held_objects`) are set down side by side: their centre goes to ``(x, y)``,
+  each keeps its offset from it and rests on what is under its own footprint. Holding
+  nothing: no change.
 """
 
 from __future__ import annotations
@@ -95,7 +98,7 @@ class OracleModel:
         return z[..., 3].clamp(0.0, 1.0)
 
     def bytes_per_prediction(self, num_objects: int) -> int:
-        return 4 * num_objects * (6 * LATENT_DIM + 3 * num_objects)
+        return 4 * num_objects * (6 * LATENT_DIM + 6 * num_objects)
 
     @torch.no_grad()
     def predict_next(self, z: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -106,10 +109,12 @@ class OracleModel:
         picked = self._pick(z, xy, held) & ~place & ~held.any(-1, keepdim=True)
         dropped = held & place
         out = z.clone()
-        out[..., 0:2] = torch.where((picked | dropped)[..., None], xy, z[..., 0:2])
+        placed_xy = self._placed_xy(z, xy, held)
+        out[..., 0:2] = torch.where(picked[..., None], xy, z[..., 0:2])
+        out[..., 0:2] = torch.where(dropped[..., None], placed_xy, out[..., 0:2])
         lift = torch.full_like(z[..., 2], HELD_HEIGHT / UNIT)
         out[..., 2] = torch.where(picked, lift, out[..., 2])
-        out[..., 2] = torch.where(dropped, self._rest_height(z, xy, held), out[..., 2])
+        out[..., 2] = torch.where(dropped, self._rest_height(z, placed_xy, held), out[..., 2])
         out[..., 3] = torch.where(picked, 1.0, torch.where(dropped, 0.0, z[..., 3]))
         return out
 
@@ -125,11 +130,22 @@ class OracleModel:
         one_hot = torch.zeros_like(inside).scatter_(-1, best, True)
         return one_hot & inside.any(-1, keepdim=True)
 
-    def _rest_height(self, z: torch.Tensor, xy: torch.Tensor, held: torch.Tensor) -> torch.Tensor:
-        """Centre height ``(M, B, 1)`` of the held block placed at ``xy`` (broadcast over K)."""
+    @staticmethod
+    def _placed_xy(z: torch.Tensor, xy: torch.Tensor, held: torch.Tensor) -> torch.Tensor:
+        """Centres ``(M, B, K, 2)`` of the held blocks placed at ``xy``: the held group's centre
+        goes to ``xy`` and every held block keeps its offset from it (two blocks of a pinch
+        are set down side by side; one block is centred at ``xy``)."""
         hold = held.to(z.dtype).unsqueeze(-1)  # (M, B, K, 1)
-        half_held = (z[..., 4:7] * hold).amax(-2, keepdim=True)  # (M, B, 1, 3); 2 if pinched
-        gap = (xy - z[..., 0:2]).abs() - (z[..., 4:6] + half_held[..., :2])
-        under = (gap < -CONTACT_OVERLAP / UNIT).all(-1) & ~held
-        tops = torch.where(under, z[..., 2] + z[..., 6], torch.zeros_like(z[..., 2]))
-        return tops.amax(-1, keepdim=True) + half_held[..., 0, 2:3]
+        centre = (z[..., 0:2] * hold).sum(-2, keepdim=True) / hold.sum(-2, keepdim=True).clamp(1)
+        return xy + z[..., 0:2] - centre
+
+    def _rest_height(self, z: torch.Tensor, placed_xy: torch.Tensor,
+                     held: torch.Tensor) -> torch.Tensor:
+        """Centre heights ``(M, B, K)`` of blocks set down at ``placed_xy``: each on the highest
+        top among the blocks not held that its footprint overlaps, or on the table."""
+        gap = ((placed_xy.unsqueeze(-2) - z[..., None, :, 0:2]).abs()
+               - (z[..., :, None, 4:6] + z[..., None, :, 4:6]))  # (M, B, K placed, K other, 2)
+        under = (gap < -CONTACT_OVERLAP / UNIT).all(-1) & ~held.unsqueeze(-2)
+        tops = torch.where(under, (z[..., 2] + z[..., 6]).unsqueeze(-2),
+                           torch.zeros_like(under, dtype=z.dtype))
+        return tops.amax(-1) + z[..., 6]

@@ -57,13 +57,15 @@ def test_place_rests_on_what_the_footprint_covers() -> None:
     torch.testing.assert_close(picking_while_holding, z[:, 0])
 
 
-def test_two_pinched_cubes_are_placed_at_a_cube_height() -> None:
-    """Both held (a pinch, sim.env.held_objects): the rest height uses one cube's half height."""
+def test_two_pinched_cubes_are_set_down_side_by_side() -> None:
+    """Both held (a pinch, sim.env.held_objects): their centre goes to the place point, each
+    keeps its offset and rests on what is under its own footprint."""
     model = OracleModel()
-    z = model.encode(_obs([[0.3, 0.0, 0.3], [0.33, 0.0, 0.3], [0.55, 0.05, 0.015]], [C, C, C],
+    z = model.encode(_obs([[0.3, 0.0, 0.3], [0.33, 0.0, 0.3], [0.385, -0.1, 0.015]], [C, C, C],
                           held=[True, True, False]))
     out = _step(model, z, 0.40, -0.1, place=True)
-    torch.testing.assert_close(out[0, :2, 2] * UNIT, torch.tensor([0.015, 0.015]))
+    torch.testing.assert_close(out[0, :2, :2] * UNIT, torch.tensor([[0.385, -0.1], [0.415, -0.1]]))
+    torch.testing.assert_close(out[0, :2, 2] * UNIT, torch.tensor([0.045, 0.015]))
     assert not out[0, :, 3].any()
 
 

@@ -25,7 +25,7 @@ export PYTHONPATH=/tmp/site:$PWD:${PYTHONPATH:-} PYTHONUNBUFFERED=1 FWM_PROGRESS
 DEADLINE=${DEADLINE:-560}; DEV=${DEV:-cuda}
 OVERRIDES=${OVERRIDES:-collect.worlds=8192 train.ensemble=5 train.epochs=15 train.lr=5e-4
   train.precision=tf32 evaluate.episodes=256 evaluate.examples=200 evaluate.worlds=512
-  plan.episodes=20 plan.worlds=100 plan.compile=true plan.memory_budget=17179869184}
+  plan.episodes=20 plan.worlds=20 plan.compile=true plan.memory_budget=17179869184}
 log() { echo "[$(date +%T)] $*" | tee -a "$OUT/session.log"; }
 step() { grep -a '^\[[0-9]/[0-9]\]\|^preset' $Q/pipeline.log 2>/dev/null | tail -1; }
 last() { tail -c 400 "$1" 2>/dev/null | tr '\r' '\n' | grep -a . | tail -1; }

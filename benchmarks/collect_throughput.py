@@ -8,7 +8,8 @@ camera frames/s, bytes per transition, the GPU-memory high-water mark (torch's
 seconds spent per stage (physics, render, crops, policy, write, other) with the bottleneck
 named, and the share of the simulated world-steps kept as transitions (``--profile`` adds a
 cProfile per world count). Before timing, ``--warmup-steps`` primitives with the arm at home
-load the kernels and, on CUDA, capture the primitive's graph; with ``--workers`` > 1 the
+load the kernels and, on CUDA, capture the primitive's graph (the set-up is reported in parts: the
+env and observer built, the first primitive, the first observation); with ``--workers`` > 1 the
 collection runs on Ray workers, whose start-up is then part of the wall time (the README's
 main job). Rows are printed as a table and the JSON file is rewritten after every row.
 
@@ -54,14 +55,22 @@ def gpu_memory(device: str) -> dict[str, float] | None:
 def measure(cfg: CollectConfig, warmup_steps: int, profile: str | None = None) -> dict:
     """One collection of ``cfg``; its throughput, stage times and memory (and, with
     ``profile``, a cProfile of the collection written there, its top functions printed)."""
+    parts = dict(build_s=0.0, first_step_s=0.0, first_observe_s=0.0)
     t0 = time.perf_counter()
     if cfg.workers == 1:
         env, observer = simulator(cfg, cfg.device)
+        parts["build_s"] = time.perf_counter() - t0
         home = np.tile([[0.5, 0.0]], (env.nworld, 1))
-        for _ in range(warmup_steps):
+        for i in range(warmup_steps):
+            t1 = time.perf_counter()
             env.step(home, active=np.zeros(env.nworld, bool))
+            t2 = time.perf_counter()
             observer.observe()
+            if i == 0:
+                parts["first_step_s"] = t2 - t1
+                parts["first_observe_s"] = time.perf_counter() - t2
     setup = time.perf_counter() - t0
+    print("setup: " + ", ".join(f"{k} {v:.1f}" for k, v in parts.items()), flush=True)
     if cfg.device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats(torch.device(cfg.device))
     profiler = cProfile.Profile() if profile else None
@@ -77,7 +86,7 @@ def measure(cfg: CollectConfig, warmup_steps: int, profile: str | None = None) -
     return dict(
         worlds=cfg.worlds, workers=cfg.workers, transitions=summary["counts"]["transitions"],
         episodes=summary["counts"]["episodes"], wall_s=summary["wall_time_s"],
-        setup_s=setup, transitions_per_s=summary["transitions_per_s"],
+        setup_s=setup, setup_parts=parts, transitions_per_s=summary["transitions_per_s"],
         camera_frames_per_s=summary["camera_frames_per_s"],
         bytes_per_transition=summary["bytes_per_transition"],
         stage_seconds=seconds,

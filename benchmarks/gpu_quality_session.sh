@@ -26,12 +26,13 @@ DEADLINE=${DEADLINE:-560}; DEV=${DEV:-cuda}
 OVERRIDES=${OVERRIDES:-collect.worlds=8192 train.ensemble=5 train.epochs=15 train.lr=5e-4
   train.precision=tf32 evaluate.episodes=256 evaluate.examples=200 evaluate.worlds=512
   plan.episodes=20 plan.worlds=20 plan.compile=true plan.memory_budget=17179869184}
+OVERRIDES=${OVERRIDES//$'\n'/ }  # one line: bg pastes it into a bash -c script
 log() { echo "[$(date +%T)] $*" | tee -a "$OUT/session.log"; }
 step() { grep -a '^\[[0-9]/[0-9]\]\|^preset' $Q/pipeline.log 2>/dev/null | tail -1; }
 last() { tail -c 400 "$1" 2>/dev/null | tr '\r' '\n' | grep -a . | tail -1; }
 bg() {  # bg NAME COMMAND: COMMAND in its own process session (it outlives the call), logging to
   # $Q/NAME.log and touching $Q/NAME.done when it ends
-  rm -f "$Q/$1.done"
+  rm -f "$Q/$1.done"; : >>"$Q/$1.log"  # the log exists before `running` can look
   ( setsid nohup bash -c "echo \"[\$(date +%T)] $1 starts\"; $2; \
       echo \"[\$(date +%T)] $1 exit \$?\"; touch $Q/$1.done" >>"$Q/$1.log" 2>&1 & )
 }

@@ -9,6 +9,8 @@
 #   torch         compiled training step and fp32-compiled decision latency (torch only)
 #   cold          collect_throughput.py, 8,192 worlds, empty kernel cache (start-up + rate)
 #   warm          the same in a new process, kernel cache filled by `cold` (warm start-up)
+#   aot           the same with only the kernels of `fwm sim kernels` (built on a CPU, carried as
+#                 .offline-gpu/warp-cache.tar.xz) in the cache: what they save of a cold start
 #   pipeline-bg   fwm pipeline --preset cubes-paper (+ $OVERRIDES) in the background
 #   wait-collect  wait until the pipeline's collect step has finished
 #   experts-bg    optimal expert, 21 tasks x $EPISODES episodes, on MJWarp (solver_sweep.py), in
@@ -60,9 +62,14 @@ for stage in "$@"; do
         --precisions fp32 --compile fp32 bf16 --repeats 5 --out "$OUT/plan_throughput_compile.json" \
         --profile "$OUT/decide_profile.txt" \
         2>&1 | grep -v 'Warning\|check(' | tee -a "$OUT/session.log" ;;
-    cold|warm)  # issue 10's goal: 200k transitions in <= 2 min, start-up included
-      python benchmarks/collect_throughput.py --device $DEV --worlds ${COLLECT_WORLDS:-8192} \
-        --transitions ${COLLECT_TRANSITIONS:-204800} --out "$OUT/collect_${stage}.json" 2>&1 \
+    cold|warm|aot)  # issue 10's goal: 200k transitions in <= 2 min, start-up included
+      if [ $stage = aot ]; then
+        rm -rf /tmp/aot-cache && mkdir -p /tmp/aot-cache
+        tar -xJf .offline-gpu/warp-cache.tar.xz -C /tmp/aot-cache || exit 2
+      fi
+      ( [ $stage = aot ] && export WARP_CACHE_PATH=/tmp/aot-cache
+        python benchmarks/collect_throughput.py --device $DEV --worlds ${COLLECT_WORLDS:-8192} \
+          --transitions ${COLLECT_TRANSITIONS:-204800} --out "$OUT/collect_${stage}.json" ) 2>&1 \
         | tr '\r' '\n' | grep -v '^Module \|it/s\]$' | tee -a "$OUT/session.log" ;;
     pipeline-bg)
       bg pipeline "python -m fwm pipeline --preset cubes-paper --device $DEV --out $Q/run \

@@ -1,4 +1,5 @@
-"""``fwm sim rollout``: roll an expert or data policy out and write its summary and pictures."""
+"""``fwm sim rollout``: roll an expert or data policy out and write its summary and pictures;
+``fwm sim kernels``: compile the simulator's Warp kernels for a GPU ahead of time."""
 
 from __future__ import annotations
 
@@ -19,6 +20,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     ro = sim_sub.add_parser("rollout", help="roll a policy out and write summary.json + PNGs")
     add_config_arguments(ro, RolloutConfig)
     ro.set_defaults(func=rollout)
+    from sim.kernels import KernelsConfig
+
+    kn = sim_sub.add_parser("kernels", help="compile the simulator's Warp kernels for a CUDA "
+                            "architecture into Warp's kernel cache (WARP_CACHE_PATH); no GPU "
+                            "needed")
+    add_config_arguments(kn, KernelsConfig)
+    kn.set_defaults(func=kernels)
 
 
 def rollout(args: argparse.Namespace) -> int:
@@ -34,3 +42,15 @@ def rollout(args: argparse.Namespace) -> int:
           f"{summary['physics_steps_per_primitive']} physics steps/primitive, "
           f"{summary['unstable_worlds']} unstable, {summary['wall_time_s']:.1f} s -> {cfg.out}")
     return 130 if summary["interrupted"] else 0
+
+
+def kernels(args: argparse.Namespace) -> int:
+    """Run ``fwm sim kernels``."""
+    from sim.kernels import KernelsConfig, build_kernels
+
+    cfg = config_from_args(KernelsConfig, args)
+    summary = build_kernels(cfg, progress=sys.stderr.isatty() or "FWM_PROGRESS" in os.environ)
+    print(f"{summary['compiled']} modules compiled for sm_{summary['arch']} "
+          f"({', '.join(summary['envs'])}; {len(summary['skipped'])} without kernels skipped) "
+          f"in {summary['seconds']:.0f} s -> {summary['cache_dir']}")
+    return 0

@@ -74,3 +74,12 @@ def test_existing_output_is_not_overwritten(fwm, tmp_path):
     proc = fwm("sim", "rollout", "--out", out)
     assert proc.returncode == 2 and "exists" in proc.stderr
     assert (out / "keep.txt").read_text() == "precious"
+
+
+@pytest.mark.parametrize(("args", "needle"), [(("--envs", "cube"), "envs must be among"),
+                                              (("--arch", "sm90"), "invalid int")])
+def test_sim_kernels_bad_input_gives_one_line_and_exit_code_2(fwm, args, needle):
+    proc = fwm("sim", "kernels", *args)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], proc.stderr

@@ -16,6 +16,7 @@ import time
 import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import warp as wp
@@ -50,35 +51,49 @@ def create_modules(env: str) -> None:
     observer.observe()
 
 
+def cached_binary(module: wp.Module, arch: int) -> Path:
+    """Where Warp's kernel cache keeps ``module``'s CUDA binary for ``arch``."""
+    wp.init()  # sets the cache folder (idempotent)
+    name = module.get_module_identifier()
+    return Path(wp.config.kernel_cache_dir) / name / f"{name}.sm{arch}.cubin"
+
+
 def compile_modules(modules: Iterable[wp.Module], arch: int, progress: bool = False,
-                    ) -> tuple[list[str], list[str]]:
-    """Compile ``modules`` for ``arch`` into the kernel cache: the names compiled, and those
-    skipped because they hold no kernel to compile (only functions or generic kernels)."""
-    compiled, skipped = [], []
+                    ) -> dict[str, list[str]]:
+    """Compile ``modules`` for ``arch`` into the kernel cache; returns the names ``compiled``,
+    those already ``cached`` (so an interrupted build resumes), and those ``skipped`` because
+    they hold no kernel to compile (only functions or generic kernels)."""
+    out: dict[str, list[str]] = {"compiled": [], "cached": [], "skipped": []}
     for module in tqdm(list(modules), desc=f"compile sm_{arch}", disable=not progress):
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # generic kernels without overloads
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # generic kernels without overloads
+            try:
+                if cached_binary(module, arch).exists():
+                    out["cached"].append(module.name)
+                    continue
                 wp.compile_aot_module(module, arch=arch)
-            compiled.append(module.name)
-        except RuntimeError as err:
-            if "No compilable kernels" not in str(err):
-                raise
-            skipped.append(module.name)
-    return compiled, skipped
+            except RuntimeError as err:
+                if "No compilable kernels" not in str(err):
+                    raise
+                out["skipped"].append(module.name)
+                continue
+        out["compiled"].append(module.name)
+    return out
 
 
 def build_kernels(cfg: KernelsConfig, progress: bool = False) -> dict:
-    """Create every env's modules and compile all loaded Warp modules for ``cfg.arch``;
-    returns a summary (counts, names skipped, the cache folder, seconds)."""
+    """Create every env's modules and compile all loaded Warp modules for ``cfg.arch`` (those
+    not in the cache yet); returns a summary (counts, names skipped, the cache folder,
+    seconds)."""
     t0 = time.perf_counter()
     for env in cfg.envs:
         create_modules(env)
     from warp._src.context import user_modules  # Warp keeps no public list of its modules
 
-    compiled, skipped = compile_modules(user_modules.values(), cfg.arch, progress)
-    return dict(arch=cfg.arch, envs=list(cfg.envs), compiled=len(compiled), skipped=skipped,
+    names = compile_modules(user_modules.values(), cfg.arch, progress)
+    return dict(arch=cfg.arch, envs=list(cfg.envs), compiled=len(names["compiled"]),
+                cached=len(names["cached"]), skipped=names["skipped"],
                 cache_dir=str(wp.config.kernel_cache_dir), seconds=time.perf_counter() - t0)
 
 
-__all__ = ["KernelsConfig", "build_kernels", "compile_modules", "create_modules"]
+__all__ = ["KernelsConfig", "build_kernels", "cached_binary", "compile_modules", "create_modules"]

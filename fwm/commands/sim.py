@@ -50,7 +50,8 @@ def kernels(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(KernelsConfig, args)
     summary = build_kernels(cfg, progress=sys.stderr.isatty() or "FWM_PROGRESS" in os.environ)
-    print(f"{summary['compiled']} modules compiled for sm_{summary['arch']} "
-          f"({', '.join(summary['envs'])}; {len(summary['skipped'])} without kernels skipped) "
-          f"in {summary['seconds']:.0f} s -> {summary['cache_dir']}")
+    print(f"{summary['compiled']} modules compiled for sm_{summary['arch']}, "
+          f"{summary['cached']} already cached ({', '.join(summary['envs'])}; "
+          f"{len(summary['skipped'])} without kernels skipped) in {summary['seconds']:.0f} s "
+          f"-> {summary['cache_dir']}")
     return 0

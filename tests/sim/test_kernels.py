@@ -2,24 +2,25 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 import warp as wp
 
 from sim.config import ConfigError
-from sim.kernels import KernelsConfig, compile_modules
+from sim.kernels import KernelsConfig, cached_binary, compile_modules
 
 
-def test_a_module_compiles_for_sm90_into_the_kernel_cache() -> None:
+def test_a_module_compiles_for_sm90_into_the_kernel_cache_once() -> None:
     import sim.physics  # noqa: F401  (registers the module's kernels)
 
     module = wp.get_module("sim.physics")
-    compiled, skipped = compile_modules([module, wp.get_module("warp.math")], arch=90)
-    assert compiled == ["sim.physics"] and skipped == ["warp.math"]
-    name = module.get_module_identifier()
-    cubin = Path(wp.config.kernel_cache_dir) / name / f"{name}.sm90.cubin"
+    cubin = cached_binary(module, 90)
+    cubin.unlink(missing_ok=True)
+    got = compile_modules([module, wp.get_module("warp.math")], arch=90)
+    assert got == {"compiled": ["sim.physics"], "cached": [], "skipped": ["warp.math"]}
     assert cubin.stat().st_size > 0
+    assert cubin.parent.name == module.get_module_identifier()
+    again = compile_modules([module], arch=90)  # an interrupted build resumes
+    assert again == {"compiled": [], "cached": ["sim.physics"], "skipped": []}
 
 
 @pytest.mark.parametrize("kwargs, needle", [({"arch": 3}, "arch must be >= 50"),

@@ -1,7 +1,8 @@
 """Ahead-of-time compilation of the simulator's Warp kernels for a CUDA architecture.
 
 MJWarp builds many of its kernels per model at run time, and a GPU process with an empty kernel
-cache spends minutes compiling them (132 s for Cubes at 8,192 worlds on an H100). Compilation
+cache compiles them first (Cubes at 8,192 worlds on an H100: a start-up of 132 s, against 26 s
+with a filled cache). Compilation
 needs no GPU: :func:`build_kernels` runs every env through one primitive and one observation
 on Warp's CPU device, which creates the modules a GPU run loads, and compiles each of them for
 ``arch`` into Warp's kernel cache (``WARP_CACHE_PATH``, else Warp's default folder). A GPU

@@ -139,8 +139,8 @@ class OracleModel:
         centre = (z[..., 0:2] * hold).sum(-2, keepdim=True) / hold.sum(-2, keepdim=True).clamp(1)
         return xy + z[..., 0:2] - centre
 
-    def _rest_height(self, z: torch.Tensor, placed_xy: torch.Tensor,
-                     held: torch.Tensor) -> torch.Tensor:
+    @staticmethod
+    def _rest_height(z: torch.Tensor, placed_xy: torch.Tensor, held: torch.Tensor) -> torch.Tensor:
         """Centre heights ``(M, B, K)`` of blocks set down at ``placed_xy``: each on the highest
         top among the blocks not held that its footprint overlaps, or on the table."""
         gap = ((placed_xy.unsqueeze(-2) - z[..., None, :, 0:2]).abs()

@@ -42,7 +42,8 @@ running() { [ -f "$Q/$1.log" ] && [ ! -f "$Q/$1.done" ]; }
 
 copy_outputs() {  # small files only: logs, configs, summaries, metrics, the report
   cp $Q/pipeline.log "$OUT/pipeline.log" 2>/dev/null
-  grep -av '^Module ' $Q/experts.log >"$OUT/experts.log" 2>/dev/null; [ -d $Q/run ] || return 0
+  grep -av '^Module ' $Q/experts.log >"$OUT/experts.log" 2>/dev/null
+  cp $Q/expert_all_tasks.json "$OUT/" 2>/dev/null; [ -d $Q/run ] || return 0
   (cd $Q/run && find . -name '*.json' -size -2M -o -name '*.md' -o -name '*.html' \
      -o -name '*.png' -size -3M -o -name 'events.out.tfevents*' -size -4M \
      | grep -v '/shards/\|/checkpoints/' | tar -cf - -T - 2>/dev/null) | (mkdir -p "$OUT/run" \
@@ -80,7 +81,7 @@ for stage in "$@"; do
       log "$(step)" ;;
     experts-bg)
       bg experts "python benchmarks/solver_sweep.py --device $DEV --variants fast --nworld \
-        --slip-worlds 0 --tasks all --episodes ${EPISODES:-100} --out $OUT/expert_all_tasks.json" ;;
+        --slip-worlds 0 --tasks all --episodes ${EPISODES:-100} --out $Q/expert_all_tasks.json" ;;
     oracle)
       python -m fwm plan oracle --env cubes --tasks train zero_shot \
         --episodes ${ORACLE_EPISODES:-100} --worlds ${ORACLE_EPISODES:-100} --grid ${ORACLE_GRID:-100} \

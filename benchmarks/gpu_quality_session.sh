@@ -6,7 +6,8 @@
 # Run from the repo root on the device machine with the offline wheels in /tmp/site
 # (benchmarks/RESULTS.md, "How the GPU runs are made"), except `torch`, which needs only torch and
 # tqdm (the first call, while it carries the pack's first part). Stages, several per call allowed:
-#   torch         compiled training step and fp32-compiled decision latency (torch only)
+#   torch         compiled decision latency of the GNN formulations (gnn_variants.py), 20 and 1
+#                 members, then the compiled training step (torch only)
 #   cold          collect_throughput.py, 8,192 worlds, empty kernel cache (start-up + rate)
 #   warm          the same in a new process, kernel cache filled by `cold` (warm start-up)
 #   aot           the same with only the kernels of `fwm sim kernels` (built on a CPU, carried as
@@ -55,14 +56,15 @@ for stage in "$@"; do
   log "stage $stage"
   case $stage in
     torch)
+      for m in 20 1; do
+        python benchmarks/gnn_variants.py --device $DEV --members $m --precisions bf16 tf32 \
+          --out "$OUT/gnn_variants_m$m.json" --profile "$OUT/decide_profile_m$m.txt" 2>&1 \
+          | grep -v 'Warning\|check(' | tee -a "$OUT/session.log"
+      done
       python benchmarks/train_throughput.py --device $DEV --members 20 --batches 10 \
         --warmup 2 --precisions tf32 bf16-autocast --compile \
         --out "$OUT/train_throughput_compile.json" 2>&1 | grep -v 'Warning\|check(' \
-        | tee -a "$OUT/session.log"
-      python benchmarks/plan_throughput.py --device $DEV --members 1 20 --objects 6 --grid 100 \
-        --precisions fp32 --compile fp32 bf16 --repeats 5 --out "$OUT/plan_throughput_compile.json" \
-        --profile "$OUT/decide_profile.txt" \
-        2>&1 | grep -v 'Warning\|check(' | tee -a "$OUT/session.log" ;;
+        | tee -a "$OUT/session.log" ;;
     cold|warm|aot)  # issue 10's goal: 200k transitions in <= 2 min, start-up included
       if [ $stage = aot ]; then
         rm -rf /tmp/aot-cache && mkdir -p /tmp/aot-cache

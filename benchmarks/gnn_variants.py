@@ -1,0 +1,172 @@
+"""Decision latency of GNN-layer formulations, side by side in one run (issue 13's 50 ms goal).
+
+Each variant replaces ``training.model.GNNLayer.forward`` with an algebraically equal
+formulation (same weights), then times a compiled ``planning.search.decide`` of a
+random-initialised ensemble (10k candidates, K objects) and checks the predictions against the
+committed formulation:
+
+- ``base``: the committed layer (the edge activations' self-edge subtracted off the diagonal);
+- ``mask``: the self-edge masked inside the sum (the edge tensor is used once, so a compiler
+  may fuse it into the sum over senders instead of writing it);
+- ``merged``: ``mask`` plus the node MLP's aggregate weight folded into the edge MLP's second
+  layer (``W_g (W_e2 Σ h + (K-1) b) = (W_g W_e2) Σ h + …``): one H x H matmul per node
+  instead of two;
+- ``gram``: ``merged`` plus the edge LayerNorm's mean and variance from per-node projections
+  (``var(u_i + v_j) = var u_i + var v_j + 2 cov(u_i, v_j)``, a K x K Gram product), so only a
+  pointwise map and the sum over senders touch the K x K x H edges.
+
+    python benchmarks/gnn_variants.py --device cpu --members 2 --grid 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+from benchmarks.plan_throughput import DELTA, _decide_fn, _inputs, profile, timed
+from dataset.format import normalize_action
+from planning.models import EnsembleModel
+from planning.search import SearchConfig, action_grid
+from training import model as model_lib
+from training.ensemble import VectorizedEnsemble
+from training.model import default_config
+
+BASE = model_lib.GNNLayer.forward
+
+
+def _mm(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Per-member ``x @ w.T``: ``x (M, *, i)``, ``w (M, o, i)`` → ``(M, *, o)``."""
+    m = w.shape[0]
+    return torch.bmm(x.reshape(m, -1, x.shape[-1]), w.transpose(1, 2)).reshape(
+        *x.shape[:-1], w.shape[1])
+
+
+def _bcast(p: torch.Tensor, dims: int) -> torch.Tensor:
+    """Per-member vector ``(M, F)`` shaped to broadcast over ``dims`` dims before F."""
+    return p.reshape(p.shape[0], *([1] * dims), p.shape[-1])
+
+
+def _node(self, z, a_node, hid_sum, merged: bool):
+    k = z.shape[-2]
+    if not merged:
+        agg = self.edge_fc2.split([hid_sum], bias_scale=float(k - 1))
+        return F.relu(self.node_norm(self.node_fc1.split([z, a_node, agg])))
+    d, a = z.shape[-1], a_node.shape[-1]
+    w_n = self.node_fc1.weight
+    w_g = w_n[:, :, d + a:]
+    w_c = torch.bmm(w_g, self.edge_fc2.weight)
+    b_c = self.node_fc1.bias + (k - 1) * torch.bmm(w_g, self.edge_fc2.bias[:, :, None])[..., 0]
+    lead = z.dim() - 2
+    pre = (_mm(z, w_n[:, :, :d]) + _mm(a_node, w_n[:, :, d:d + a]) + _mm(hid_sum, w_c)
+           + _bcast(b_c, lead))
+    return F.relu(self.node_norm(pre))
+
+
+def _offdiag(k: int, device) -> torch.Tensor:
+    return (~torch.eye(k, dtype=torch.bool, device=device))[:, :, None]
+
+
+def forward_mask(self, z, a, merged: bool = False):
+    k = z.shape[-2]
+    a_node = a.unsqueeze(-2)
+    parts = [z.unsqueeze(-3), z.unsqueeze(-2), a_node.unsqueeze(-2)]
+    hid = F.relu(self.edge_norm(self.edge_fc1.split(parts)))
+    hid_sum = (hid * _offdiag(k, z.device)).sum(-2)
+    return self.node_fc2(_node(self, z, a_node, hid_sum, merged))
+
+
+def forward_merged(self, z, a):
+    return forward_mask(self, z, a, merged=True)
+
+
+def forward_gram(self, z, a):
+    k, d = z.shape[-2], z.shape[-1]
+    a_node = a.unsqueeze(-2)
+    w = self.edge_fc1.weight
+    lead = z.dim() - 2
+    v = _mm(z, w[:, :, :d])  # source part, (M, B, K, H)
+    u = _mm(z, w[:, :, d:2 * d]) + _mm(a_node, w[:, :, 2 * d:]) + _bcast(self.edge_fc1.bias, lead)
+    uc, vc = u - u.mean(-1, keepdim=True), v - v.mean(-1, keepdim=True)
+    h = u.shape[-1]
+    var = (uc.square().mean(-1)[..., :, None] + vc.square().mean(-1)[..., None, :]
+           + (2.0 / h) * torch.matmul(uc, vc.transpose(-1, -2)))  # (M, B, K, K): [i, j]
+    r = torch.rsqrt(var + self.edge_norm.eps)[..., None]
+    g, b = _bcast(self.edge_norm.weight, lead + 1), _bcast(self.edge_norm.bias, lead + 1)
+    x = (uc[..., :, None, :] + vc[..., None, :, :]) * r
+    hid_sum = (F.relu(x * g + b) * _offdiag(k, z.device)).sum(-2)
+    return self.node_fc2(_node(self, z, a_node, hid_sum, merged=True))
+
+
+VARIANTS = {"base": BASE, "mask": forward_mask, "merged": forward_merged, "gram": forward_gram}
+
+
+def run_variant(name, ens, obs, goal_obs, z, acts, args, device) -> dict:
+    model_lib.GNNLayer.forward = VARIANTS[name]
+    torch._dynamo.reset()
+    row = {"variant": name}
+    with torch.no_grad():
+        pred = ens.predict_next(z, acts[:1000]).float()
+    for precision in args.precisions:
+        model = EnsembleModel(ens, DELTA, precision=precision, compile=True)
+        fn = _decide_fn(model, obs, goal_obs, SearchConfig(grid=args.grid,
+                                                           memory_budget=args.memory_budget))
+        row[f"{precision}+compile_ms"], got = timed(fn, device, args.repeats)
+        row[f"{precision}_index"] = got.index.tolist()
+        if args.profile and precision == args.precisions[-1]:
+            profile(fn, device, args.profile, f"variant {name} {precision}+compile")
+    return row, pred
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", default="cuda")
+    p.add_argument("--members", type=int, default=20)
+    p.add_argument("--objects", type=int, default=6)
+    p.add_argument("--grid", type=int, default=100)
+    p.add_argument("--worlds", type=int, default=4)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--memory-budget", type=int, default=2**34)
+    p.add_argument("--precisions", nargs="+", default=["tf32", "bf16"])
+    p.add_argument("--variants", nargs="+", default=["base", "gram", "merged", "mask"],
+                   choices=list(VARIANTS))
+    p.add_argument("--profile", type=Path)
+    p.add_argument("--out", type=Path)
+    args = p.parse_args(argv)
+    device = torch.device(args.device)
+    ens = VectorizedEnsemble(default_config(), seeds=list(range(args.members))).to(device).eval()
+    obs, goal_obs = _inputs(args.objects, args.worlds, device, seed=1)
+    z = ens.encode(obs[:1][None].expand(args.members, 1, *obs.shape[1:]))[:, 0]
+    n = args.grid ** 2
+    acts = normalize_action(torch.cat([action_grid(args.grid, device),
+                                       torch.zeros(n, 1, device=device)], 1))
+    rows, ref = [], None
+    for name in args.variants:
+        row, pred = run_variant(name, ens, obs, goal_obs, z, acts, args, device)
+        ref = pred if ref is None else ref
+        row["max_abs_diff_vs_first"] = float((pred - ref).abs().max())
+        rows.append(row)
+        if args.out:
+            _write(args, device, rows)
+        print(f"{name:8s} " + "  ".join(f"{k} {row[k]:.2f}" for k in row if k.endswith("_ms"))
+              + f"  |Δẑ| {row['max_abs_diff_vs_first']:.2e}"
+              + "  same argmin " + " ".join(
+                  f"{pr} {sum(a == b for a, b in zip(row[pr + '_index'], rows[0][pr + '_index'], strict=True))}"
+                  f"/{len(row[pr + '_index'])}" for pr in args.precisions), flush=True)
+    model_lib.GNNLayer.forward = BASE
+    return 0
+
+
+def _write(args: argparse.Namespace, device: torch.device, rows: list[dict]) -> None:
+    """The rows so far (a call cut short keeps what it measured)."""
+    args.out.write_text(json.dumps({"device": str(device), "gpu": (
+        torch.cuda.get_device_name(device) if device.type == "cuda" else None),
+        "args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

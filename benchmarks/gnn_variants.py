@@ -152,13 +152,19 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row)
         if args.out:
             _write(args, device, rows)
+        same = " ".join(f"{pr} {_same(row, rows[0], pr)}" for pr in args.precisions)
         print(f"{name:8s} " + "  ".join(f"{k} {row[k]:.2f}" for k in row if k.endswith("_ms"))
-              + f"  |Δẑ| {row['max_abs_diff_vs_first']:.2e}"
-              + "  same argmin " + " ".join(
-                  f"{pr} {sum(a == b for a, b in zip(row[pr + '_index'], rows[0][pr + '_index'], strict=True))}"
-                  f"/{len(row[pr + '_index'])}" for pr in args.precisions), flush=True)
+              + f"  |Δẑ| {row['max_abs_diff_vs_first']:.2e}  same argmin {same}", flush=True)
+        if args.out:
+            _write(args, device, rows)
     model_lib.GNNLayer.forward = BASE
     return 0
+
+
+def _same(row: dict, first: dict, precision: str) -> str:
+    """How many worlds' choices equal the first variant's, as ``n/total``."""
+    a, b = row[precision + "_index"], first[precision + "_index"]
+    return f"{sum(x == y for x, y in zip(a, b, strict=True))}/{len(a)}"
 
 
 def _write(args: argparse.Namespace, device: torch.device, rows: list[dict]) -> None:

@@ -150,8 +150,6 @@ def main(argv: list[str] | None = None) -> int:
         ref = pred if ref is None else ref
         row["max_abs_diff_vs_first"] = float((pred - ref).abs().max())
         rows.append(row)
-        if args.out:
-            _write(args, device, rows)
         same = " ".join(f"{pr} {_same(row, rows[0], pr)}" for pr in args.precisions)
         print(f"{name:8s} " + "  ".join(f"{k} {row[k]:.2f}" for k in row if k.endswith("_ms"))
               + f"  |Δẑ| {row['max_abs_diff_vs_first']:.2e}  same argmin {same}", flush=True)

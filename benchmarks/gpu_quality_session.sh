@@ -7,7 +7,8 @@
 # (benchmarks/RESULTS.md, "How the GPU runs are made"), except `torch`, which needs only torch and
 # tqdm (the first call, while it carries the pack's first part). Stages, several per call allowed:
 #   torch         compiled decision latency of the GNN formulations (gnn_variants.py), 20 and 1
-#                 members, then the compiled training step (torch only)
+#                 members (torch only)
+#   train-speed   the compiled training step, 20 members (torch only)
 #   cold          collect_throughput.py, 8,192 worlds, empty kernel cache (start-up + rate)
 #   warm          the same in a new process, kernel cache filled by `cold` (warm start-up)
 #   aot           the same with only the kernels of `fwm sim kernels` (built on a CPU, carried as
@@ -56,11 +57,17 @@ for stage in "$@"; do
   log "stage $stage"
   case $stage in
     torch)
-      for m in 20 1; do
-        python benchmarks/gnn_variants.py --device $DEV --members $m --precisions bf16 tf32 \
-          --out "$OUT/gnn_variants_m$m.json" --profile "$OUT/decide_profile_m$m.txt" 2>&1 \
-          | grep -v 'Warning\|check(' | tee -a "$OUT/session.log"
-      done
+      python benchmarks/gnn_variants.py --device $DEV --members 20 --precisions bf16 tf32 \
+        --variants base gram --out "$OUT/gnn_variants_m20.json" \
+        --profile "$OUT/decide_profile_m20.txt" 2>&1 | grep -v 'Warning\|check(' \
+        | tee -a "$OUT/session.log"
+      python benchmarks/gnn_variants.py --device $DEV --members 1 --precisions bf16 \
+        --variants base gram --out "$OUT/gnn_variants_m1.json" 2>&1 \
+        | grep -v 'Warning\|check(' | tee -a "$OUT/session.log"
+      python benchmarks/gnn_variants.py --device $DEV --members 20 --precisions bf16 \
+        --variants merged mask --out "$OUT/gnn_variants_m20b.json" 2>&1 \
+        | grep -v 'Warning\|check(' | tee -a "$OUT/session.log" ;;
+    train-speed)
       python benchmarks/train_throughput.py --device $DEV --members 20 --batches 10 \
         --warmup 2 --precisions tf32 bf16-autocast --compile \
         --out "$OUT/train_throughput_compile.json" 2>&1 | grep -v 'Warning\|check(' \

@@ -67,11 +67,14 @@ for stage in "$@"; do
       python benchmarks/gnn_variants.py --device $DEV --members 20 --precisions bf16 \
         --variants merged mask --out "$OUT/gnn_variants_m20b.json" 2>&1 \
         | grep -v 'Warning\|check(' | tee -a "$OUT/session.log" ;;
-    train-speed)
-      python benchmarks/train_throughput.py --device $DEV --members 20 --batches 10 \
-        --warmup 2 --precisions tf32 bf16-autocast --compile \
-        --out "$OUT/train_throughput_compile.json" 2>&1 | grep -v 'Warning\|check(' \
-        | tee -a "$OUT/session.log" ;;
+    train-speed)  # AB=DIR: also with DIR's training package first on the path (an A/B)
+      for v in committed ${AB:+ab}; do
+        ( [ $v = ab ] && export PYTHONPATH=$AB:$PYTHONPATH
+          python benchmarks/train_throughput.py --device $DEV --members 20 --batches 10 \
+            --warmup 2 --precisions tf32 bf16-autocast --compile \
+            --out "$OUT/train_throughput_compile_$v.json" ) 2>&1 | grep -v 'Warning\|check(' \
+          | tee -a "$OUT/session.log"
+      done ;;
     cold|warm|aot)  # issue 10's goal: 200k transitions in <= 2 min, start-up included
       if [ $stage = aot ]; then
         rm -rf /tmp/aot-cache && mkdir -p /tmp/aot-cache

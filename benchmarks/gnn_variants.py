@@ -3,17 +3,15 @@
 Each variant replaces ``training.model.GNNLayer.forward`` with an algebraically equal
 formulation (same weights), then times a compiled ``planning.search.decide`` of a
 random-initialised ensemble (10k candidates, K objects) and checks the predictions against the
-committed formulation:
+first variant's:
 
-- ``base``: the committed layer (the edge activations' self-edge subtracted off the diagonal);
-- ``mask``: the self-edge masked inside the sum (the edge tensor is used once, so a compiler
-  may fuse it into the sum over senders instead of writing it);
-- ``merged``: ``mask`` plus the node MLP's aggregate weight folded into the edge MLP's second
-  layer (``W_g (W_e2 Σ h + (K-1) b) = (W_g W_e2) Σ h + …``): one H x H matmul per node
-  instead of two;
-- ``gram``: ``merged`` plus the edge LayerNorm's mean and variance from per-node projections
-  (``var(u_i + v_j) = var u_i + var v_j + 2 cov(u_i, v_j)``, a K x K Gram product), so only a
-  pointwise map and the sum over senders touch the K x K x H edges.
+- ``committed``: the layer as committed (``training.model.GNNLayer``: edge LayerNorm
+  statistics from per-object projections and a K x K Gram product, the edge MLP's second
+  layer folded into the node MLP's first; no ``(B, K, K, H)`` edge tensor is written);
+- ``edges``: the formulation before it, which builds the ``K × K × H`` edge activations and
+  subtracts the self-edge off their diagonal (kept here as the reference);
+- ``mask``: ``edges`` with the self-edge masked inside the sum (the edge tensor is used once);
+- ``merged``: ``mask`` plus the folded node weight.
 
     python benchmarks/gnn_variants.py --device cpu --members 2 --grid 20
 """
@@ -36,7 +34,18 @@ from training import model as model_lib
 from training.ensemble import VectorizedEnsemble
 from training.model import default_config
 
-BASE = model_lib.GNNLayer.forward
+COMMITTED = model_lib.GNNLayer.forward
+
+
+def forward_edges(self, z, a):
+    """The previous formulation: the edge tensor, its self-edge subtracted off the diagonal."""
+    a_node = a.unsqueeze(-2)
+    parts = [z.unsqueeze(-3), z.unsqueeze(-2)]
+    if self.edge_actions:
+        parts.append(a_node.unsqueeze(-2))
+    hid = F.relu(self.edge_norm(self.edge_fc1.split(parts)))  # (*lead, B, K, K, H)
+    hid_sum = hid.sum(dim=-2) - hid.diagonal(dim1=-3, dim2=-2).transpose(-1, -2)
+    return self.node_fc2(_node(self, z, a_node, hid_sum, merged=False))
 
 
 def _mm(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -84,25 +93,8 @@ def forward_merged(self, z, a):
     return forward_mask(self, z, a, merged=True)
 
 
-def forward_gram(self, z, a):
-    k, d = z.shape[-2], z.shape[-1]
-    a_node = a.unsqueeze(-2)
-    w = self.edge_fc1.weight
-    lead = z.dim() - 2
-    v = _mm(z, w[:, :, :d])  # source part, (M, B, K, H)
-    u = _mm(z, w[:, :, d:2 * d]) + _mm(a_node, w[:, :, 2 * d:]) + _bcast(self.edge_fc1.bias, lead)
-    uc, vc = u - u.mean(-1, keepdim=True), v - v.mean(-1, keepdim=True)
-    h = u.shape[-1]
-    var = (uc.square().mean(-1)[..., :, None] + vc.square().mean(-1)[..., None, :]
-           + (2.0 / h) * torch.matmul(uc, vc.transpose(-1, -2)))  # (M, B, K, K): [i, j]
-    r = torch.rsqrt(var + self.edge_norm.eps)[..., None]
-    g, b = _bcast(self.edge_norm.weight, lead + 1), _bcast(self.edge_norm.bias, lead + 1)
-    x = (uc[..., :, None, :] + vc[..., None, :, :]) * r
-    hid_sum = (F.relu(x * g + b) * _offdiag(k, z.device)).sum(-2)
-    return self.node_fc2(_node(self, z, a_node, hid_sum, merged=True))
-
-
-VARIANTS = {"base": BASE, "mask": forward_mask, "merged": forward_merged, "gram": forward_gram}
+VARIANTS = {"committed": COMMITTED, "edges": forward_edges, "mask": forward_mask,
+            "merged": forward_merged}
 
 
 def run_variant(name, ens, obs, goal_obs, z, acts, args, device) -> dict:
@@ -132,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--memory-budget", type=int, default=2**34)
     p.add_argument("--precisions", nargs="+", default=["tf32", "bf16"])
-    p.add_argument("--variants", nargs="+", default=["base", "gram", "merged", "mask"],
+    p.add_argument("--variants", nargs="+", default=["committed", "edges", "merged", "mask"],
                    choices=list(VARIANTS))
     p.add_argument("--profile", type=Path)
     p.add_argument("--out", type=Path)
@@ -155,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
               + f"  |Δẑ| {row['max_abs_diff_vs_first']:.2e}  same argmin {same}", flush=True)
         if args.out:
             _write(args, device, rows)
-    model_lib.GNNLayer.forward = BASE
+    model_lib.GNNLayer.forward = COMMITTED
     return 0
 
 

@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from training.model import FWM, Layers, ModelConfig, build_model
+from training.model import FWM, Layers, ModelConfig, SplitLinear, build_model
 
 
 def _stack(tensors: Sequence[torch.Tensor]) -> torch.Tensor:
@@ -50,7 +50,7 @@ class _StackedWeightBias:
         mod.bias.data.copy_(self.bias.data[m])
 
 
-class VLinear(_StackedWeightBias, nn.Module):
+class VLinear(_StackedWeightBias, SplitLinear, nn.Module):
     """M independent linear layers: ``(M, *, in)`` → ``(M, *, out)`` via ``baddbmm``."""
 
     def __init__(self, members: int, i: int, o: int):
@@ -66,19 +66,14 @@ class VLinear(_StackedWeightBias, nn.Module):
         )
         return y.reshape(*x.shape[:-1], self.out_features)
 
-    def split(self, parts: list[torch.Tensor], bias_scale: float = 1.0) -> torch.Tensor:
-        """Same as :meth:`training.model.Linear.split`, per member."""
-        m, out, start = self.members, None, 0
-        for x in parts:
-            f = x.shape[-1]
-            w = self.weight[:, :, start : start + f].transpose(1, 2)
-            y = torch.bmm(x.reshape(m, -1, f), w).reshape(*x.shape[:-1], self.out_features)
-            out = y if out is None else out + y
-            start += f
-        assert start == self.in_features, (start, self.in_features)
-        bias = self.bias.reshape(m, *([1] * (out.dim() - 2)), self.out_features)
-        return out + bias * bias_scale
+    def project(self, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        """Per member ``x[m] @ weight[m].T`` (``weight (M, o, f)``)."""
+        y = torch.bmm(x.reshape(self.members, -1, x.shape[-1]), weight.transpose(1, 2))
+        return y.reshape(*x.shape[:-1], weight.shape[1])
 
+    def shaped_bias(self, dims: int, bias: torch.Tensor | None = None) -> torch.Tensor:
+        b = self.bias if bias is None else bias
+        return b.reshape(self.members, *([1] * (dims - 2)), b.shape[-1])
 
 
 class VLayerNorm(_StackedWeightBias, nn.Module):
@@ -91,8 +86,11 @@ class VLayerNorm(_StackedWeightBias, nn.Module):
         self.bias = nn.Parameter(torch.zeros(members, f))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = F.layer_norm(x, (self.f,), eps=self.eps)
-        shape = (self.members, *([1] * (x.dim() - 2)), self.f)
+        return self.affine(F.layer_norm(x, (self.f,), eps=self.eps))
+
+    def affine(self, y: torch.Tensor) -> torch.Tensor:
+        """Per member ``γ ⊙ y + β`` over the last dim of ``y (M, *, F)``."""
+        shape = (self.members, *([1] * (y.dim() - 2)), self.f)
         return torch.addcmul(self.bias.reshape(shape), y, self.weight.reshape(shape))
 
     def load_member(self, m: int, mod: nn.LayerNorm) -> None:

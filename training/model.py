@@ -121,8 +121,20 @@ def default_config(**overrides) -> ModelConfig:
 # --------------------------------------------------------------------------- layer backend
 
 
-class Linear(nn.Linear):
-    """``nn.Linear`` (same init) plus :meth:`split` for concatenated, broadcast inputs."""
+class SplitLinear:
+    """Products of a linear layer with blocks of its weight's columns: a mixin of the layer
+    backends' linear layers (they give ``project``, ``shaped_bias``, ``weight``)."""
+
+    weight: torch.Tensor
+    in_features: int
+
+    def project(self, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        """``x @ weight.T`` for ``weight`` shaped like (a column block of) this layer's."""
+        raise NotImplementedError
+
+    def shaped_bias(self, dims: int, bias: torch.Tensor | None = None) -> torch.Tensor:
+        """The bias (or a tensor shaped like it), broadcastable to ``dims``-dim outputs."""
+        raise NotImplementedError
 
     def split(self, parts: list[torch.Tensor], bias_scale: float = 1.0) -> torch.Tensor:
         """``W @ concat(parts) + bias_scale·b`` without materialising the concatenation.
@@ -130,14 +142,37 @@ class Linear(nn.Linear):
         Parts may have different (broadcastable) shapes before the feature dimension.
         """
         out = None
-        start = 0
+        for y in self.split_parts(parts):
+            out = y if out is None else out + y
+        return out + self.shaped_bias(out.dim()) * bias_scale
+
+    def split_parts(self, parts: list[torch.Tensor]) -> list[torch.Tensor]:
+        """Each part times its block of the weight's columns (no bias), in order."""
+        out, start = [], 0
         for x in parts:
             f = x.shape[-1]
-            y = F.linear(x, self.weight[:, start : start + f])
-            out = y if out is None else out + y
+            out.append(self.project(x, self.weight[..., start : start + f]))
             start += f
         assert start == self.in_features, (start, self.in_features)
-        return out + self.bias * bias_scale
+        return out
+
+
+class Linear(SplitLinear, nn.Linear):
+    """``nn.Linear`` (same init) with :class:`SplitLinear`'s products."""
+
+    def project(self, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        return F.linear(x, weight)
+
+    def shaped_bias(self, dims: int, bias: torch.Tensor | None = None) -> torch.Tensor:
+        return self.bias if bias is None else bias
+
+
+class LayerNorm(nn.LayerNorm):
+    """``nn.LayerNorm`` plus its affine map alone, for inputs normalised elsewhere."""
+
+    def affine(self, y: torch.Tensor) -> torch.Tensor:
+        """``γ ⊙ y + β`` over the last dim."""
+        return torch.addcmul(self.bias, y, self.weight)
 
 
 class Layers:
@@ -149,7 +184,7 @@ class Layers:
         return Linear(i, o)
 
     def layer_norm(self, f: int) -> nn.Module:
-        return nn.LayerNorm(f)
+        return LayerNorm(f)
 
     def conv2d(
         self, i: int, o: int, k: int, stride: int, padding: int, bias: bool = True
@@ -271,6 +306,14 @@ class GNNLayer(nn.Module):
 
     ``e_ji = h_e(z_j, z_i, a)`` (a only with ``edge_actions``),
     ``out_i = h_n(z_i, a, Σ_{j≠i} e_ji)``; both MLPs have one hidden layer with LN + ReLU.
+
+    Computed without any linear map or reduction over H on the ``K × K`` edges: the edge
+    MLP's first layer is a source part ``v_j`` plus a target part ``u_i`` (per object), the
+    edge LayerNorm's statistics follow from theirs (``var(u_i + v_j) = var u_i + var v_j +
+    2 cov(u_i, v_j)``, a K x K product), the sum over senders is taken before the edge MLP's
+    second layer, and that layer is folded into the node MLP's first (one H x H product per
+    object). The edges see one pointwise map and the sum over senders, which a compiler fuses
+    into one pass that never writes the ``(B, K, K, H)`` edge activations.
     """
 
     def __init__(self, layers: Layers, d: int, a: int, h: int, edge_actions: bool):
@@ -284,18 +327,38 @@ class GNNLayer(nn.Module):
         self.node_fc2 = layers.linear(h, d)
 
     def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        k = z.shape[-2]
         a_node = a.unsqueeze(-2)  # (*lead, B, 1, A)
-        # hidden[..., i, j, :] belongs to the edge j → i: source z_j varies along dim -2.
-        parts = [z.unsqueeze(-3), z.unsqueeze(-2)]
-        if self.edge_actions:
-            parts.append(a_node.unsqueeze(-2))  # (*lead, B, 1, 1, A)
-        hid = F.relu(self.edge_norm(self.edge_fc1.split(parts)))  # (*lead, B, K, K, H)
-        # Σ_{j≠i}: sum over all sources minus the self-edge on the diagonal.
-        hid_sum = hid.sum(dim=-2) - hid.diagonal(dim1=-3, dim2=-2).transpose(-1, -2)
-        agg = self.edge_fc2.split([hid_sum], bias_scale=float(k - 1))  # Σ_{j≠i} e_ji
-        n = F.relu(self.node_norm(self.node_fc1.split([z, a_node, agg])))
-        return self.node_fc2(n)
+        return self.node_fc2(self._node_hidden(z, a_node, self._edge_sum(z, a_node)))
+
+    def _edge_sum(self, z: torch.Tensor, a_node: torch.Tensor) -> torch.Tensor:
+        """``Σ_{j≠i} ReLU(LN(W_e1 [z_j, z_i, a] + b))`` per receiver i: ``(*lead, B, K, H)``."""
+        k = z.shape[-2]
+        parts = [z, z, a_node] if self.edge_actions else [z, z]
+        v, *target = self.edge_fc1.split_parts(parts)
+        u, out_dtype = sum(target) + self.edge_fc1.shaped_bias(z.dim()), v.dtype
+        with torch.autocast(z.device.type, enabled=False):  # statistics in float32 at least
+            dtype = torch.promote_types(u.dtype, torch.float32)
+            u, v = u.to(dtype), v.to(dtype)
+            u, v = u - u.mean(-1, keepdim=True), v - v.mean(-1, keepdim=True)
+            var = (u.square().mean(-1).unsqueeze(-1) + v.square().mean(-1).unsqueeze(-2)
+                   + torch.matmul(u, v.transpose(-1, -2)) * (2.0 / u.shape[-1]))  # [.., i, j]
+            scale = torch.rsqrt(var + self.edge_norm.eps).unsqueeze(-1)
+        hid = F.relu(self.edge_norm.affine((u.unsqueeze(-2) + v.unsqueeze(-3)) * scale))
+        others = ~torch.eye(k, dtype=torch.bool, device=z.device).unsqueeze(-1)
+        return (hid * others).sum(-2).to(out_dtype)
+
+    def _node_hidden(self, z: torch.Tensor, a_node: torch.Tensor,
+                     edge_sum: torch.Tensor) -> torch.Tensor:
+        """``ReLU(LN(W_n [z_i, a, W_e2 edge_sum_i + (K-1) b_e2] + b_n))``, ``W_g W_e2`` folded."""
+        k, d, n = z.shape[-2], z.shape[-1], a_node.shape[-1]
+        w_agg = self.node_fc1.weight[..., d + n :]
+        weight = torch.matmul(w_agg, self.edge_fc2.weight)
+        bias = self.node_fc1.bias + (k - 1) * torch.matmul(
+            w_agg, self.edge_fc2.bias.unsqueeze(-1)).squeeze(-1)
+        fc, w = self.node_fc1, self.node_fc1.weight
+        pre = (fc.project(z, w[..., :d]) + fc.project(a_node, w[..., d : d + n])
+               + fc.project(edge_sum, weight))
+        return F.relu(self.node_norm(pre + self.node_fc1.shaped_bias(pre.dim(), bias)))
 
 
 class GNNTransition(nn.Module):

@@ -2,16 +2,17 @@
 
 Each variant replaces ``training.model.GNNLayer.forward`` with an algebraically equal
 formulation (same weights), then times a compiled ``planning.search.decide`` of a
-random-initialised ensemble (10k candidates, K objects) and checks the predictions against the
-first variant's:
+random-initialised ensemble for one world (10k candidates, K objects), and checks the
+predictions and the choices of ``--worlds`` worlds against the first variant's:
 
-- ``committed``: the layer as committed (``training.model.GNNLayer``: edge LayerNorm
-  statistics from per-object projections and a K x K Gram product, the edge MLP's second
-  layer folded into the node MLP's first; no ``(B, K, K, H)`` edge tensor is written);
-- ``edges``: the formulation before it, which builds the ``K × K × H`` edge activations and
-  subtracts the self-edge off their diagonal (kept here as the reference);
-- ``mask``: ``edges`` with the self-edge masked inside the sum (the edge tensor is used once);
-- ``merged``: ``mask`` plus the folded node weight.
+- ``committed``: the layer as committed (``training.model.GNNLayer``: per-object projections,
+  one sender's edges to all receivers at a time, the edge MLP's second layer folded into the
+  node MLP's first; no ``(B, K, K, H)`` edge tensor);
+- ``gram``: the eighth session's first form of it: the edge LayerNorm's statistics from a
+  K x K Gram product of the projections, then one pointwise map over the K x K edges and the
+  sum over senders (on an H200 inductor still wrote two edge-sized tensors);
+- ``edges``: the formulation before both, which builds the ``K × K × H`` edge activations and
+  subtracts the self-edge off their diagonal (kept here as the reference).
 
     python benchmarks/gnn_variants.py --device cpu --members 2 --grid 20
 """
@@ -39,76 +40,57 @@ COMMITTED = model_lib.GNNLayer.forward
 
 def forward_edges(self, z, a):
     """The previous formulation: the edge tensor, its self-edge subtracted off the diagonal."""
+    k = z.shape[-2]
     a_node = a.unsqueeze(-2)
     parts = [z.unsqueeze(-3), z.unsqueeze(-2)]
     if self.edge_actions:
         parts.append(a_node.unsqueeze(-2))
     hid = F.relu(self.edge_norm(self.edge_fc1.split(parts)))  # (*lead, B, K, K, H)
     hid_sum = hid.sum(dim=-2) - hid.diagonal(dim1=-3, dim2=-2).transpose(-1, -2)
-    return self.node_fc2(_node(self, z, a_node, hid_sum, merged=False))
+    agg = self.edge_fc2.split([hid_sum], bias_scale=float(k - 1))  # Σ_{j≠i} e_ji
+    return self.node_fc2(F.relu(self.node_norm(self.node_fc1.split([z, a_node, agg]))))
 
 
-def _mm(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """Per-member ``x @ w.T``: ``x (M, *, i)``, ``w (M, o, i)`` → ``(M, *, o)``."""
-    m = w.shape[0]
-    return torch.bmm(x.reshape(m, -1, x.shape[-1]), w.transpose(1, 2)).reshape(
-        *x.shape[:-1], w.shape[1])
-
-
-def _bcast(p: torch.Tensor, dims: int) -> torch.Tensor:
-    """Per-member vector ``(M, F)`` shaped to broadcast over ``dims`` dims before F."""
-    return p.reshape(p.shape[0], *([1] * dims), p.shape[-1])
-
-
-def _node(self, z, a_node, hid_sum, merged: bool):
+def forward_gram(self, z, a):
+    """LayerNorm statistics from a Gram product, then the K x K edges in one pointwise map."""
     k = z.shape[-2]
-    if not merged:
-        agg = self.edge_fc2.split([hid_sum], bias_scale=float(k - 1))
-        return F.relu(self.node_norm(self.node_fc1.split([z, a_node, agg])))
-    d, a = z.shape[-1], a_node.shape[-1]
-    w_n = self.node_fc1.weight
-    w_g = w_n[:, :, d + a:]
-    w_c = torch.bmm(w_g, self.edge_fc2.weight)
-    b_c = self.node_fc1.bias + (k - 1) * torch.bmm(w_g, self.edge_fc2.bias[:, :, None])[..., 0]
-    lead = z.dim() - 2
-    pre = (_mm(z, w_n[:, :, :d]) + _mm(a_node, w_n[:, :, d:d + a]) + _mm(hid_sum, w_c)
-           + _bcast(b_c, lead))
-    return F.relu(self.node_norm(pre))
+    a_node = a.unsqueeze(-2)
+    v, *target = self.edge_fc1.split_parts([z, z, a_node])
+    u, out_dtype = sum(target) + self.edge_fc1.shaped_bias(z.dim()), v.dtype
+    with torch.autocast(z.device.type, enabled=False):
+        dtype = torch.promote_types(u.dtype, torch.float32)
+        u, v = u.to(dtype), v.to(dtype)
+        u, v = u - u.mean(-1, keepdim=True), v - v.mean(-1, keepdim=True)
+        var = (u.square().mean(-1).unsqueeze(-1) + v.square().mean(-1).unsqueeze(-2)
+               + torch.matmul(u, v.transpose(-1, -2)) * (2.0 / u.shape[-1]))
+        scale = torch.rsqrt(var + self.edge_norm.eps).unsqueeze(-1)
+    hid = F.relu(self.edge_norm.affine((u.unsqueeze(-2) + v.unsqueeze(-3)) * scale))
+    edge_sum = (hid * _offdiag(k, z.device)).sum(-2).to(out_dtype)
+    return self.node_fc2(self._node_hidden(z, a_node, edge_sum))
 
 
 def _offdiag(k: int, device) -> torch.Tensor:
     return (~torch.eye(k, dtype=torch.bool, device=device))[:, :, None]
 
 
-def forward_mask(self, z, a, merged: bool = False):
-    k = z.shape[-2]
-    a_node = a.unsqueeze(-2)
-    parts = [z.unsqueeze(-3), z.unsqueeze(-2), a_node.unsqueeze(-2)]
-    hid = F.relu(self.edge_norm(self.edge_fc1.split(parts)))
-    hid_sum = (hid * _offdiag(k, z.device)).sum(-2)
-    return self.node_fc2(_node(self, z, a_node, hid_sum, merged))
-
-
-def forward_merged(self, z, a):
-    return forward_mask(self, z, a, merged=True)
-
-
-VARIANTS = {"committed": COMMITTED, "edges": forward_edges, "mask": forward_mask,
-            "merged": forward_merged}
+VARIANTS = {"committed": COMMITTED, "gram": forward_gram, "edges": forward_edges}
 
 
 def run_variant(name, ens, obs, goal_obs, z, acts, args, device) -> dict:
+    """Time one decision of world 0 per precision (compiled), and keep every world's choice."""
     model_lib.GNNLayer.forward = VARIANTS[name]
     torch._dynamo.reset()
     row = {"variant": name}
     with torch.no_grad():
         pred = ens.predict_next(z, acts[:1000]).float()
+    cfg = SearchConfig(grid=args.grid, memory_budget=args.memory_budget)
     for precision in args.precisions:
         model = EnsembleModel(ens, DELTA, precision=precision, compile=True)
-        fn = _decide_fn(model, obs, goal_obs, SearchConfig(grid=args.grid,
-                                                           memory_budget=args.memory_budget))
-        row[f"{precision}+compile_ms"], got = timed(fn, device, args.repeats)
-        row[f"{precision}_index"] = got.index.tolist()
+        fn = _decide_fn(model, obs[:1], goal_obs[:1], cfg)
+        row[f"{precision}+compile_ms"], _ = timed(fn, device, args.repeats)
+        row[f"{precision}_index"] = [  # one world at a time: the timed shapes, no recompile
+            int(_decide_fn(model, obs[w:w + 1], goal_obs[w:w + 1], cfg)().index[0])
+            for w in range(obs.shape[0])]
         if args.profile and precision == args.precisions[-1]:
             profile(fn, device, args.profile, f"variant {name} {precision}+compile")
     return row, pred
@@ -124,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--memory-budget", type=int, default=2**34)
     p.add_argument("--precisions", nargs="+", default=["tf32", "bf16"])
-    p.add_argument("--variants", nargs="+", default=["committed", "edges", "merged", "mask"],
+    p.add_argument("--variants", nargs="+", default=["committed", "gram", "edges"],
                    choices=list(VARIANTS))
     p.add_argument("--profile", type=Path)
     p.add_argument("--out", type=Path)

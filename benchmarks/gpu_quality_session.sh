@@ -58,11 +58,11 @@ for stage in "$@"; do
   case $stage in
     torch)
       python benchmarks/gnn_variants.py --device $DEV --members 20 --precisions bf16 \
-        --variants committed edges --out "$OUT/gnn_variants_m20.json" \
+        --variants committed gram edges --out "$OUT/gnn_variants_m20.json" \
         --profile "$OUT/decide_profile_m20.txt" 2>&1 | grep -v 'Warning\|check(' \
         | tee -a "$OUT/session.log"
       python benchmarks/gnn_variants.py --device $DEV --members 1 --precisions bf16 \
-        --variants committed edges --out "$OUT/gnn_variants_m1.json" 2>&1 \
+        --variants committed gram edges --out "$OUT/gnn_variants_m1.json" 2>&1 \
         | grep -v 'Warning\|check(' | tee -a "$OUT/session.log" ;;
     train-speed)  # AB=DIR: also with DIR's training package first on the path (an A/B)
       for v in committed ${AB:+ab}; do

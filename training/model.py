@@ -307,13 +307,11 @@ class GNNLayer(nn.Module):
     ``e_ji = h_e(z_j, z_i, a)`` (a only with ``edge_actions``),
     ``out_i = h_n(z_i, a, Σ_{j≠i} e_ji)``; both MLPs have one hidden layer with LN + ReLU.
 
-    Computed without any linear map or reduction over H on the ``K × K`` edges: the edge
-    MLP's first layer is a source part ``v_j`` plus a target part ``u_i`` (per object), the
-    edge LayerNorm's statistics follow from theirs (``var(u_i + v_j) = var u_i + var v_j +
-    2 cov(u_i, v_j)``, a K x K product), the sum over senders is taken before the edge MLP's
-    second layer, and that layer is folded into the node MLP's first (one H x H product per
-    object). The edges see one pointwise map and the sum over senders, which a compiler fuses
-    into one pass that never writes the ``(B, K, K, H)`` edge activations.
+    Computed without the ``(B, K, K, H)`` edge activations: the edge MLP's first layer is a
+    source part ``v_j`` plus a target part ``u_i`` (per object), each sender's edges to all
+    receivers are normalised, activated and added up in turn (K node-sized steps, which a
+    compiler fuses into one pass), the sum over senders is taken before the edge MLP's second
+    layer, and that layer is folded into the node MLP's first (one H x H product per object).
     """
 
     def __init__(self, layers: Layers, d: int, a: int, h: int, edge_actions: bool):
@@ -331,21 +329,26 @@ class GNNLayer(nn.Module):
         return self.node_fc2(self._node_hidden(z, a_node, self._edge_sum(z, a_node)))
 
     def _edge_sum(self, z: torch.Tensor, a_node: torch.Tensor) -> torch.Tensor:
-        """``Σ_{j≠i} ReLU(LN(W_e1 [z_j, z_i, a] + b))`` per receiver i: ``(*lead, B, K, H)``."""
+        """``Σ_{j≠i} ReLU(LN(W_e1 [z_j, z_i, a] + b))`` per receiver i: ``(*lead, B, K, H)``.
+
+        One sender j at a time over all receivers i: the pre-activation ``u_i + v_j``, centred
+        as ``(u_i − ū_i) + (v_j − v̄_j)``, is normalised by its own variance (exactly the edge
+        LayerNorm, in float32 at least); the self-edge i = j is zeroed.
+        """
         k = z.shape[-2]
         parts = [z, z, a_node] if self.edge_actions else [z, z]
         v, *target = self.edge_fc1.split_parts(parts)
         u, out_dtype = sum(target) + self.edge_fc1.shaped_bias(z.dim()), v.dtype
-        with torch.autocast(z.device.type, enabled=False):  # statistics in float32 at least
-            dtype = torch.promote_types(u.dtype, torch.float32)
-            u, v = u.to(dtype), v.to(dtype)
-            u, v = u - u.mean(-1, keepdim=True), v - v.mean(-1, keepdim=True)
-            var = (u.square().mean(-1).unsqueeze(-1) + v.square().mean(-1).unsqueeze(-2)
-                   + torch.matmul(u, v.transpose(-1, -2)) * (2.0 / u.shape[-1]))  # [.., i, j]
-            scale = torch.rsqrt(var + self.edge_norm.eps).unsqueeze(-1)
-        hid = F.relu(self.edge_norm.affine((u.unsqueeze(-2) + v.unsqueeze(-3)) * scale))
-        others = ~torch.eye(k, dtype=torch.bool, device=z.device).unsqueeze(-1)
-        return (hid * others).sum(-2).to(out_dtype)
+        dtype = torch.promote_types(out_dtype, torch.float32)
+        u, v = u.to(dtype), v.to(dtype)
+        u, v = u - u.mean(-1, keepdim=True), v - v.mean(-1, keepdim=True)
+        others = ~torch.eye(k, dtype=torch.bool, device=z.device).unsqueeze(-1)  # (K, K, 1)
+        total = torch.zeros_like(u)
+        for j in range(k):
+            x = u + v[..., j : j + 1, :]  # edges j → i for every receiver i
+            x = x * torch.rsqrt(x.square().mean(-1, keepdim=True) + self.edge_norm.eps)
+            total = total + F.relu(self.edge_norm.affine(x)) * others[j]
+        return total.to(out_dtype)
 
     def _node_hidden(self, z: torch.Tensor, a_node: torch.Tensor,
                      edge_sum: torch.Tensor) -> torch.Tensor:

@@ -354,14 +354,13 @@ class GNNLayer(nn.Module):
                      edge_sum: torch.Tensor) -> torch.Tensor:
         """``ReLU(LN(W_n [z_i, a, W_e2 edge_sum_i + (K-1) b_e2] + b_n))``, ``W_g W_e2`` folded."""
         k, d, n = z.shape[-2], z.shape[-1], a_node.shape[-1]
-        w_agg = self.node_fc1.weight[..., d + n :]
-        weight = torch.matmul(w_agg, self.edge_fc2.weight)
-        bias = self.node_fc1.bias + (k - 1) * torch.matmul(
-            w_agg, self.edge_fc2.bias.unsqueeze(-1)).squeeze(-1)
         fc, w = self.node_fc1, self.node_fc1.weight
+        w_agg = w[..., d + n :]
+        folded = torch.matmul(w_agg, self.edge_fc2.weight)
+        bias = fc.bias + (k - 1) * torch.matmul(w_agg, self.edge_fc2.bias.unsqueeze(-1)).squeeze(-1)
         pre = (fc.project(z, w[..., :d]) + fc.project(a_node, w[..., d : d + n])
-               + fc.project(edge_sum, weight))
-        return F.relu(self.node_norm(pre + self.node_fc1.shaped_bias(pre.dim(), bias)))
+               + fc.project(edge_sum, folded))
+        return F.relu(self.node_norm(pre + fc.shaped_bias(pre.dim(), bias)))
 
 
 class GNNTransition(nn.Module):

@@ -5,14 +5,15 @@ formulation (same weights), then times a compiled ``planning.search.decide`` of 
 random-initialised ensemble for one world (10k candidates, K objects), and checks the
 predictions and the choices of ``--worlds`` worlds against the first variant's:
 
-- ``committed``: the layer as committed (``training.model.GNNLayer``: per-object projections,
-  one sender's edges to all receivers at a time, the edge MLP's second layer folded into the
-  node MLP's first; no ``(B, K, K, H)`` edge tensor);
+- ``committed``: the layer as committed (``training.model.GNNLayer``: per-object projections
+  with contiguous weight blocks, one sender's edges to all receivers at a time, the edge MLP's
+  second layer folded into the node MLP's first; no ``(B, K, K, H)`` edge tensor);
 - ``gram``: the eighth session's first form of it: the edge LayerNorm's statistics from a
   K x K Gram product of the projections, then one pointwise map over the K x K edges and the
   sum over senders (on an H200 inductor still wrote two edge-sized tensors);
-- ``edges``: the formulation before both, which builds the ``K × K × H`` edge activations and
-  subtracts the self-edge off their diagonal (kept here as the reference).
+- ``edges``: the layer before both, which builds the ``K × K × H`` edge activations,
+  subtracts the self-edge off their diagonal and multiplies strided weight blocks (kept here
+  as the reference).
 
     python benchmarks/gnn_variants.py --device cpu --members 2 --grid 20
 """
@@ -38,17 +39,30 @@ from training.model import default_config
 COMMITTED = model_lib.GNNLayer.forward
 
 
+def _strided_split(layer, parts: list[torch.Tensor], bias_scale: float = 1.0) -> torch.Tensor:
+    """The previous ``VLinear.split``: per-member products with strided column blocks."""
+    m, out, start = layer.members, None, 0
+    for x in parts:
+        f = x.shape[-1]
+        w = layer.weight[:, :, start : start + f].transpose(1, 2)
+        y = torch.bmm(x.reshape(m, -1, f), w).reshape(*x.shape[:-1], layer.out_features)
+        out = y if out is None else out + y
+        start += f
+    return out + layer.shaped_bias(out.dim()) * bias_scale
+
+
 def forward_edges(self, z, a):
-    """The previous formulation: the edge tensor, its self-edge subtracted off the diagonal."""
+    """The previous layer exactly: the edge tensor, its self-edge subtracted off the diagonal,
+    strided weight blocks."""
     k = z.shape[-2]
     a_node = a.unsqueeze(-2)
     parts = [z.unsqueeze(-3), z.unsqueeze(-2)]
     if self.edge_actions:
         parts.append(a_node.unsqueeze(-2))
-    hid = F.relu(self.edge_norm(self.edge_fc1.split(parts)))  # (*lead, B, K, K, H)
+    hid = F.relu(self.edge_norm(_strided_split(self.edge_fc1, parts)))  # (*lead, B, K, K, H)
     hid_sum = hid.sum(dim=-2) - hid.diagonal(dim1=-3, dim2=-2).transpose(-1, -2)
-    agg = self.edge_fc2.split([hid_sum], bias_scale=float(k - 1))  # Σ_{j≠i} e_ji
-    return self.node_fc2(F.relu(self.node_norm(self.node_fc1.split([z, a_node, agg]))))
+    agg = _strided_split(self.edge_fc2, [hid_sum], bias_scale=float(k - 1))  # Σ_{j≠i} e_ji
+    return self.node_fc2(F.relu(self.node_norm(_strided_split(self.node_fc1, [z, a_node, agg]))))
 
 
 def forward_gram(self, z, a):

@@ -151,10 +151,15 @@ class SplitLinear:
         out, start = [], 0
         for x in parts:
             f = x.shape[-1]
-            out.append(self.project(x, self.weight[..., start : start + f]))
+            out.append(self.project(x, self.columns(start, start + f)))
             start += f
         assert start == self.in_features, (start, self.in_features)
         return out
+
+    def columns(self, start: int, stop: int) -> torch.Tensor:
+        """Columns ``start:stop`` of the weight, copied contiguous: a strided block (row stride
+        ``in_features``, often odd) keeps cuBLAS off its fast tensor-core kernels."""
+        return self.weight[..., start:stop].contiguous()
 
 
 class Linear(SplitLinear, nn.Linear):
@@ -354,11 +359,11 @@ class GNNLayer(nn.Module):
                      edge_sum: torch.Tensor) -> torch.Tensor:
         """``ReLU(LN(W_n [z_i, a, W_e2 edge_sum_i + (K-1) b_e2] + b_n))``, ``W_g W_e2`` folded."""
         k, d, n = z.shape[-2], z.shape[-1], a_node.shape[-1]
-        fc, w = self.node_fc1, self.node_fc1.weight
-        w_agg = w[..., d + n :]
+        fc = self.node_fc1
+        w_agg = fc.weight[..., d + n :]
         folded = torch.matmul(w_agg, self.edge_fc2.weight)
         bias = fc.bias + (k - 1) * torch.matmul(w_agg, self.edge_fc2.bias.unsqueeze(-1)).squeeze(-1)
-        pre = (fc.project(z, w[..., :d]) + fc.project(a_node, w[..., d : d + n])
+        pre = (fc.project(z, fc.columns(0, d)) + fc.project(a_node, fc.columns(d, d + n))
                + fc.project(edge_sum, folded))
         return F.relu(self.node_norm(pre + fc.shaped_bias(pre.dim(), bias)))
 

@@ -90,8 +90,11 @@ def _offdiag(k: int, device) -> torch.Tensor:
 VARIANTS = {"committed": COMMITTED, "gram": forward_gram, "edges": forward_edges}
 
 
-def run_variant(name, ens, obs, goal_obs, z, acts, args, device) -> dict:
-    """Time one decision of world 0 per precision (compiled), and keep every world's choice."""
+def run_variant(name: str, ens: VectorizedEnsemble, obs: torch.Tensor, goal_obs: torch.Tensor,
+                z: torch.Tensor, acts: torch.Tensor, args: argparse.Namespace,
+                device: torch.device) -> tuple[dict, torch.Tensor]:
+    """Time one decision of world 0 per precision (compiled) and keep every world's choice;
+    also returns the variant's float32 predictions for 1,000 candidates."""
     model_lib.GNNLayer.forward = VARIANTS[name]
     torch._dynamo.reset()
     row = {"variant": name}

@@ -314,9 +314,10 @@ class GNNLayer(nn.Module):
 
     Computed without the ``(B, K, K, H)`` edge activations: the edge MLP's first layer is a
     source part ``v_j`` plus a target part ``u_i`` (per object), each sender's edges to all
-    receivers are normalised, activated and added up in turn (K node-sized steps, which a
-    compiler fuses into one pass), the sum over senders is taken before the edge MLP's second
-    layer, and that layer is folded into the node MLP's first (one H x H product per object).
+    receivers are normalised, activated and added up in turn (K node-sized steps, which
+    inductor fuses into one kernel per layer on the CPU), the sum over senders is taken
+    before the edge MLP's second layer, and that layer is folded into the node MLP's first
+    (one H x H product per object).
     """
 
     def __init__(self, layers: Layers, d: int, a: int, h: int, edge_actions: bool):
@@ -360,7 +361,7 @@ class GNNLayer(nn.Module):
         """``ReLU(LN(W_n [z_i, a, W_e2 edge_sum_i + (K-1) b_e2] + b_n))``, ``W_g W_e2`` folded."""
         k, d, n = z.shape[-2], z.shape[-1], a_node.shape[-1]
         fc = self.node_fc1
-        w_agg = fc.weight[..., d + n :]
+        w_agg = fc.columns(d + n, fc.in_features)
         folded = torch.matmul(w_agg, self.edge_fc2.weight)
         bias = fc.bias + (k - 1) * torch.matmul(w_agg, self.edge_fc2.bias.unsqueeze(-1)).squeeze(-1)
         pre = (fc.project(z, fc.columns(0, d)) + fc.project(a_node, fc.columns(d, d + n))

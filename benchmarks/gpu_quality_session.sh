@@ -6,8 +6,8 @@
 # Run from the repo root on the device machine with the offline wheels in /tmp/site
 # (benchmarks/RESULTS.md, "How the GPU runs are made"), except `torch`, which needs only torch and
 # tqdm (the first call, while it carries the pack's first part). Stages, several per call allowed:
-#   torch         compiled decision latency of the GNN formulations (gnn_variants.py), 20 and 1
-#                 members (torch only)
+#   torch         compiled decision latency of the GNN formulations $VARIANTS (gnn_variants.py),
+#                 20 and 1 members (torch only)
 #   train-speed   the compiled training step, 20 members (torch only)
 #   cold          collect_throughput.py, 8,192 worlds, empty kernel cache (start-up + rate)
 #   warm          the same in a new process, kernel cache filled by `cold` (warm start-up)
@@ -58,11 +58,11 @@ for stage in "$@"; do
   case $stage in
     torch)
       python benchmarks/gnn_variants.py --device $DEV --members 20 --precisions bf16 \
-        --variants committed gram edges --out "$OUT/gnn_variants_m20.json" \
+        --variants ${VARIANTS:-committed gram edges} --out "$OUT/gnn_variants_m20.json" \
         --profile "$OUT/decide_profile_m20.txt" 2>&1 | grep -v 'Warning\|check(' \
         | tee -a "$OUT/session.log"
       python benchmarks/gnn_variants.py --device $DEV --members 1 --precisions bf16 \
-        --variants committed gram edges --out "$OUT/gnn_variants_m1.json" 2>&1 \
+        --variants ${VARIANTS:-committed gram edges} --out "$OUT/gnn_variants_m1.json" 2>&1 \
         | grep -v 'Warning\|check(' | tee -a "$OUT/session.log" ;;
     train-speed)  # AB=DIR: also with DIR's training package first on the path (an A/B)
       for v in committed ${AB:+ab}; do

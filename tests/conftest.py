@@ -74,8 +74,8 @@ def fwm(capsys) -> Callable[..., CliResult]:
 @pytest.fixture(scope="session")
 def pre_refactor() -> dict:
     """The recording: ``commands`` (``fwm ...`` lines writing under :data:`RECORDED_ROOT`),
-    ``shards`` (sha256 by path under that root), ``model`` (sha256 per tensor) and ``history``
-    of the float64 training run."""
+    ``shards`` (sha256 by path under that root), ``model`` (a fingerprint per tensor) and
+    ``history`` of the float64 training run."""
     return json.loads(PRE_REFACTOR.read_text())
 
 

@@ -22,13 +22,14 @@ TRAIN_ARGS = ("--ensemble", "2", "--epochs", "1", "--batch-size", "16", "--laten
 RECORDED_THREADS = 2
 """torch threads of the recording (a 2-core machine); reductions depend on the thread count."""
 REL = 1e-9
-"""Relative tolerance: float64 rounding differs by ~1e-15 between CPUs; any change to what
-training computes moves these numbers by far more."""
+"""Relative tolerance (also the absolute one, for sums near 0): float64 rounding differs by
+~1e-15 between CPUs; any change to what training computes moves these numbers by far more."""
 
 
 def fingerprint(t: torch.Tensor) -> list[float]:
-    """``[Σx, Σ|x|, Σ x·sin(0.7 i + 0.3)]`` of a tensor in float64: three numbers that any change
-    of its values moves, and that rounding moves only by rounding."""
+    """``[Σx, Σ|x|, Σ x·sin(0.7 i + 0.3)]`` of a tensor in float64: three numbers that a change
+    of its values moves (a swap too: the weights differ per position), and that rounding moves
+    only by rounding."""
     x = t.detach().to(torch.float64).flatten()
     w = torch.sin(torch.arange(x.numel(), dtype=torch.float64) * 0.7 + 0.3)
     return [x.sum().item(), x.abs().sum().item(), (x * w).sum().item()]

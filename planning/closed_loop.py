@@ -52,8 +52,9 @@ REST_ANGULAR = 0.5
 REASONS = ("success", "not_at_rest", "unstable", "ik_failed", "budget", "no_goal")
 """How an episode ended (``no_goal``: the expert twin failed, the world was not planned)."""
 
-Decider = Callable[[Any, Goal, torch.Tensor, SearchConfig], Decision]
-"""``decider(obs, goal, holding, config) -> Decision``: one decision for a batch of worlds."""
+Decider = Callable[[Any, Goal, torch.Tensor, SearchConfig, torch.Tensor | None], Decision]
+"""``decider(obs, goal, holding, config, exclude) -> Decision``: one decision for a batch of
+worlds (``exclude``: :func:`planning.search.decide`'s points ruled out per world, or None)."""
 
 
 def blocks_at_rest(env: BatchedEnv) -> np.ndarray:
@@ -138,6 +139,11 @@ class PlannerPolicy:
     are set by :func:`plan_round`; ``keep_first`` keeps the first decision's heuristic over the
     whole grid (heat map). Each decision's choice, value, disagreement and latency are kept in
     ``log`` for the caller.
+
+    Failed picks: a pick after which the gripper is still empty is remembered per world until
+    a pick succeeds, and while ``config.exclude_radius > 0`` the next pick decisions exclude
+    the candidates within that radius of every remembered point (one-step search has no other
+    memory: a model that predicts a grasp where none happens would choose the same pick again).
     """
 
     def __init__(self, decider: Decider, config: SearchConfig, kinds: tuple, oracle: bool,
@@ -148,9 +154,43 @@ class PlannerPolicy:
         self.keep_first = keep_first
         self.heatmap: np.ndarray | None = None
         self.log: list[dict] = []
+        self.failed: dict[int, list[np.ndarray]] = {}
+        """Row of the group -> (x, y) of its failed picks since its last successful pick."""
+        self.pending: dict[int, np.ndarray] = {}
+        """Row of the group -> (x, y) of the pick it was last told to make, not yet judged."""
 
     def reset(self, mask: np.ndarray | None = None) -> None:
-        """Nothing to forget between episodes (the goal is set per round)."""
+        """Forget the failed picks of the group's rows in ``mask`` (all if None); the goal is
+        set per round."""
+        if mask is None:
+            self.failed.clear()
+            self.pending.clear()
+            return
+        for w in np.flatnonzero(mask):
+            self.failed.pop(int(w), None)
+            self.pending.pop(int(w), None)
+
+    def _judge_picks(self, rows: np.ndarray, held: np.ndarray) -> None:
+        """Each row's pending pick failed if its gripper is empty now; a success clears the
+        row's failed picks."""
+        for w, h in zip(rows.tolist(), held.tolist(), strict=True):
+            last = self.pending.pop(w, None)
+            if last is not None and h:
+                self.failed.pop(w, None)
+            elif last is not None:
+                self.failed.setdefault(w, []).append(last)
+
+    def _exclude(self, rows: np.ndarray, held: np.ndarray) -> torch.Tensor | None:
+        """``(R, E, 2)`` failed picks of the empty-handed rows (NaN-padded), or None."""
+        lists = [[] if h else self.failed.get(w, [])
+                 for w, h in zip(rows.tolist(), held, strict=True)]
+        most = max(map(len, lists), default=0)
+        if self.config.exclude_radius <= 0 or most == 0:
+            return None
+        out = np.full((len(lists), most, 2), np.nan)
+        for i, points in enumerate(lists):
+            out[i, : len(points)] = np.reshape(points, (-1, 2))
+        return torch.as_tensor(out, device=self.goal.z.device)
 
     def act(self, view: WorldView) -> np.ndarray:
         xy = np.zeros((len(view.worlds), 2))  # inactive worlds: ignored (arm stays home)
@@ -161,15 +201,20 @@ class PlannerPolicy:
         sel = torch.as_tensor(view.worlds[rows], device=self.goal.z.device)
         goal = Goal(self.goal.z[:, sel],
                     None if self.goal.order is None else self.goal.order[sel])
-        holding = torch.as_tensor(view.held[rows].any(axis=1))
+        held = view.held[rows].any(axis=1)
+        self._judge_picks(rows, held)
         config = replace(self.config, keep_grid=self.keep_first and self.heatmap is None)
+        exclude = self._exclude(rows, held)
         start = time.perf_counter()
-        dec = self.decider(obs, goal, holding, config)
+        dec = self.decider(obs, goal, torch.as_tensor(held), config, exclude)
         latency = time.perf_counter() - start
         if dec.grid_values is not None:
             g = self.config.grid
             self.heatmap = dec.grid_values[0].float().cpu().numpy().reshape(g, g)
         xy[rows] = dec.action[:, :2].double().cpu().numpy()
+        for w, h, a in zip(rows.tolist(), held, xy[rows], strict=True):
+            if not h:
+                self.pending[w] = a.copy()
         self.log.append(dict(worlds=view.worlds[rows], value=dec.value.float().cpu().numpy(),
                              disagreement=dec.disagreement.float().cpu().numpy(),
                              latency=latency))
@@ -290,7 +335,8 @@ def _grab_frames(runner: EpisodeRunner, worlds: list[int], running: np.ndarray,
 
 def local_decider(model: Any) -> Decider:
     """Decisions in this process: :func:`planning.search.decide` on ``model``."""
-    return lambda obs, goal, holding, config: decide(model, obs, goal, holding, config)
+    return lambda obs, goal, holding, config, exclude=None: decide(model, obs, goal, holding,
+                                                                   config, exclude=exclude)
 
 
 __all__ = ["MAX_ACTIONS", "REASONS", "REST_ANGULAR", "REST_LINEAR", "Decider", "GoalExamples",

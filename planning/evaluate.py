@@ -102,6 +102,9 @@ class PlanConfig:
     compile: bool = option(False, help="torch.compile the candidate transitions (fuses the "
                            "edge ops; the first decision compiles)")
     max_actions: int = option(MAX_ACTIONS, help="actions per episode")
+    failed_pick_radius: float = option(0.0, help="after a pick that leaves the gripper empty, "
+                                       "do not pick within this distance [m] of it again until "
+                                       "a pick succeeds (0: off, the paper's planner)")
     device: str = option("cpu", help="cpu, cuda or cuda:N (cuda:N only with one worker)")
     workers: int = option(1, help="Ray workers; shards of episodes are spread over them")
     grid_workers: int = option(1, help="Ray workers that split every decision's action grid")
@@ -229,7 +232,8 @@ def load_model(spec: ModelSpec) -> Any:
 def search_config(cfg: PlanConfig) -> SearchConfig:
     """The per-decision search settings of ``cfg``."""
     return SearchConfig(grid=cfg.grid, heuristic=search_heuristic(cfg.env, cfg.heuristic),
-                        match_cost=cfg.match_cost, memory_budget=cfg.memory_budget)
+                        match_cost=cfg.match_cost, memory_budget=cfg.memory_budget,
+                        exclude_radius=cfg.failed_pick_radius)
 
 
 def validate(cfg: PlanConfig) -> list[Task]:
@@ -240,6 +244,7 @@ def validate(cfg: PlanConfig) -> list[Task]:
                         ("--max-actions", cfg.max_actions)):
         check_min(name, value, 1)
     check_min("--gifs", cfg.gifs, 0)
+    check_min("--failed-pick-radius", cfg.failed_pick_radius, 0)
     require(cfg.workers == 1 or cfg.grid_workers == 1, "--workers and --grid-workers cannot "
             "both exceed 1: shard the episodes or every decision's grid, not both")
     require(not (cfg.resume and cfg.overwrite), "--resume and --overwrite exclude each other")

@@ -50,6 +50,7 @@ class GridJob:
     holding: torch.Tensor
     config: SearchConfig
     candidates: tuple[int, int]
+    exclude: torch.Tensor | None = None
 
 
 def decide_range(job: GridJob, worker: WorkerSpec) -> Decision:
@@ -58,7 +59,7 @@ def decide_range(job: GridJob, worker: WorkerSpec) -> Decision:
 
     model = load_model(replace(job.spec, device=worker.device))
     dec = decide(model, job.obs, to_device(job.goal, model.device), job.holding, job.config,
-                 candidates=job.candidates)
+                 candidates=job.candidates, exclude=job.exclude)
     return to_device(dec, "cpu")
 
 
@@ -68,10 +69,10 @@ class ShardedDecider:
     def __init__(self, pool: WorkerPool, spec: Any, shards: int) -> None:
         self.pool, self.spec, self.shards = pool, spec, shards
 
-    def __call__(self, obs: Any, goal: Goal, holding: torch.Tensor,
-                 config: SearchConfig) -> Decision:
-        obs, goal, holding = (to_device(x, "cpu") for x in (obs, goal, holding))
-        jobs = [GridJob(self.spec, obs, goal, holding, config, r)
+    def __call__(self, obs: Any, goal: Goal, holding: torch.Tensor, config: SearchConfig,
+                 exclude: torch.Tensor | None = None) -> Decision:
+        obs, goal, holding, exclude = (to_device(x, "cpu") for x in (obs, goal, holding, exclude))
+        jobs = [GridJob(self.spec, obs, goal, holding, config, r, exclude)
                 for r in grid_ranges(config.grid ** 2, self.shards)]
         return merge_decisions(self.pool.run(decide_range, jobs, show_progress=False))
 

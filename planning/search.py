@@ -41,11 +41,14 @@ class SearchConfig:
                              help="per-pair cost the object matching minimises (Alg. 1 and 3)")
     memory_budget: int = option(2**30, help="bytes of working memory per chunk of candidates")
     keep_grid: bool = option(False, help="return every candidate's heuristic (heat maps)")
+    exclude_radius: float = option(0.0, help="candidates within this distance [m] of a world's "
+                                             "excluded points are not chosen (0: none are)")
 
     def validate(self) -> None:
         check_choices(self)
         check_min("grid", self.grid, 2)
         check_min("memory_budget", self.memory_budget, 1)
+        check_min("exclude_radius", self.exclude_radius, 0.0)
 
 
 def default_config() -> SearchConfig:
@@ -131,14 +134,25 @@ def _candidate_actions(points: torch.Tensor, holding: torch.Tensor, world: torch
     return torch.cat([points[cand], holding[world, None].to(points.dtype)], dim=-1)
 
 
+def _excluded(points: torch.Tensor, exclude: torch.Tensor, radius: float) -> torch.Tensor:
+    """``(W, n)`` bool: candidate ``points (n, 2)`` lies within ``radius`` of one of its world's
+    ``exclude (W, E, 2)`` points (NaN rows exclude nothing)."""
+    dist = torch.cdist(points[None].double(), exclude.double().to(points.device))
+    return (dist < radius).any(-1)
+
+
 @torch.no_grad()
 def decide(model: PlanningModel, obs: Any, goal: Goal, holding: torch.Tensor,
-           config: SearchConfig, candidates: tuple[int, int] | None = None) -> Decision:
+           config: SearchConfig, candidates: tuple[int, int] | None = None,
+           exclude: torch.Tensor | None = None) -> Decision:
     """Choose one action per world: argmin over the grid of the members' mean heuristic.
 
     ``holding (W,)`` bool says which worlds' grippers hold a block (place) and which are
     empty (pick). ``candidates = (start, stop)`` searches only that range of flat grid indices
-    (a shard of the grid); ``Decision.index`` is always the global grid index.
+    (a shard of the grid); ``Decision.index`` is always the global grid index. ``exclude
+    (W, E, 2)`` points [m] (NaN rows: none) rule out the candidates within
+    ``config.exclude_radius`` of them (their value is +inf; a world with every candidate
+    excluded gets the lowest one).
     """
     config.validate()
     z = model.encode(obs)
@@ -159,6 +173,9 @@ def decide(model: PlanningModel, obs: Any, goal: Goal, holding: torch.Tensor,
         values[:, s : s + chunk] = h[:, : min(chunk, total - s)]
     values = values.view(m, w, n)
     mean = values.mean(0)
+    if exclude is not None and config.exclude_radius > 0:
+        mean = mean.masked_fill(_excluded(points[start:stop], exclude, config.exclude_radius),
+                                float("inf"))
     value, best = mean.min(dim=1)  # first minimum: lowest index on ties
     worlds = torch.arange(w, device=model.device)
     return Decision(action=_candidate_actions(points, holding, worlds, best + start),

@@ -2,13 +2,22 @@
 roof (Algorithm 2) are built, success means goal and rest, and a decision split over two Ray
 workers chooses exactly the unsharded action."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
 
 from cluster.driver import WorkerPool, plan_workers
 from cluster.runtime import shutdown_ray
-from planning.closed_loop import REASONS, blocks_at_rest, expert_goals, local_decider, plan_round
+from planning.closed_loop import (
+    REASONS,
+    PlannerPolicy,
+    blocks_at_rest,
+    expert_goals,
+    local_decider,
+    plan_round,
+)
 from planning.evaluate import (
     ModelSpec,
     load_model,
@@ -18,7 +27,7 @@ from planning.evaluate import (
 )
 from planning.grid_workers import ShardedDecider, grid_ranges
 from planning.oracle import OracleModel, OracleObservation
-from planning.search import SearchConfig, decide, encode_goal
+from planning.search import Decision, Goal, SearchConfig, decide, encode_goal
 from planning.summary import wilson
 from sim.blocks import BlockType
 from sim.config import ConfigError
@@ -146,3 +155,40 @@ def test_wilson_interval() -> None:
     assert lo == pytest.approx(0.8882, abs=1e-3) and hi == pytest.approx(0.9785, abs=1e-3)
     assert wilson(0, 0) == (0.0, 1.0)
     assert wilson(0, 10)[0] == pytest.approx(0.0) and wilson(10, 10)[1] == pytest.approx(1.0)
+
+
+def test_planner_excludes_its_failed_picks_until_a_pick_succeeds() -> None:
+    calls = []
+
+    def decider(obs, goal, holding, config, exclude):
+        calls.append(None if exclude is None else exclude.clone())
+        xy = torch.tensor([[0.50, 0.00], [0.40, 0.10]])[: len(holding)]
+        act = torch.cat([xy, holding[:, None].float()], 1)
+        zero = torch.zeros(len(holding))
+        return Decision(act, torch.zeros(len(holding), dtype=torch.long), zero, zero[None])
+
+    policy = PlannerPolicy(decider, SearchConfig(exclude_radius=0.02), (BlockType.CUBE,), True)
+    policy.goal, policy.active = Goal(torch.zeros(1, 2, 1, 4)), np.ones(2, bool)
+
+    def act(*held: bool) -> None:
+        h = np.array(held)[:, None]
+        policy.act(SimpleNamespace(worlds=np.arange(2), pos=np.zeros((2, 1, 3)),
+                                   quat=np.tile([1.0, 0, 0, 0], (2, 1, 1)), held=h))
+
+    act(False, False)  # both pick
+    act(False, True)  # world 0's pick failed, world 1 now holds (place)
+    assert calls[0] is None
+    torch.testing.assert_close(calls[1][0], torch.tensor([[0.50, 0.00]], dtype=torch.float64))
+    assert calls[1][1].isnan().all()  # a world that holds a block excludes nothing
+    act(False, False)  # world 0 failed again; world 1 placed (not a pick: nothing to judge)
+    assert calls[2].shape == (2, 2, 2) and calls[2][1].isnan().all()
+    act(True, False)  # world 0's pick succeeded: its failures are forgotten; world 1's failed
+    assert calls[3][0].isnan().all()
+    torch.testing.assert_close(calls[3][1], torch.tensor([[0.40, 0.10]], dtype=torch.float64))
+    policy.reset()
+    assert not policy.failed and not policy.pending
+    off = PlannerPolicy(decider, SearchConfig(), (BlockType.CUBE,), True)
+    off.goal, off.active, policy = policy.goal, policy.active, off
+    act(False, False)
+    act(False, False)
+    assert calls[-1] is None  # radius 0: the paper's planner, no exclusion

@@ -102,6 +102,28 @@ def test_sharded_search_chooses_exactly_the_unsharded_action() -> None:
     assert merge_decisions(tie).index.item() == 0
 
 
+def test_excluded_points_are_never_chosen_and_shards_agree() -> None:
+    model = OracleModel(members=2)
+    obs = _obs([START, START])
+    goal = encode_goal(model, _obs([GOAL, GOAL]))
+    holding = torch.tensor([False, False])
+    nan = float("nan")
+    # World 0 excludes the pick of cube 1; world 1 excludes nothing (NaN row).
+    exclude = torch.tensor([[[0.53, 0.06]], [[nan, nan]]])
+    cfg = SearchConfig(grid=GRID, exclude_radius=0.035)
+    dec = decide(model, obs, goal, holding, cfg, exclude=exclude)
+    points = action_grid(GRID, dtype=torch.float64)
+    assert (points[dec.index[0]] - torch.tensor([0.53, 0.06])).norm() >= 0.035
+    assert dec.index[1].item() == _index(0.53, 0.06) and torch.isfinite(dec.value).all()
+    off = decide(model, obs, goal, holding, SearchConfig(grid=GRID), exclude=exclude)
+    assert (off.index == _index(0.53, 0.06)).all()  # radius 0: exclusion off
+    bounds = [0, 40, 77, GRID * GRID]
+    shards = [decide(model, obs, goal, holding, cfg, candidates=(a, b), exclude=exclude)
+              for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    merged = merge_decisions(shards)
+    assert (merged.index == dec.index).all() and (merged.value == dec.value).all()
+
+
 def test_bad_settings_raise_config_errors() -> None:
     model = OracleModel(members=20)
     obs = _obs([START])
@@ -110,6 +132,8 @@ def test_bad_settings_raise_config_errors() -> None:
         decide(model, obs, goal, torch.tensor([False]), SearchConfig(grid=GRID, memory_budget=100))
     with pytest.raises(ConfigError, match="unknown heuristic"):
         decide(model, obs, goal, torch.tensor([False]), SearchConfig(heuristic="nope"))
+    with pytest.raises(ConfigError, match="exclude_radius"):
+        decide(model, obs, goal, torch.tensor([False]), SearchConfig(exclude_radius=-0.01))
     with pytest.raises(ConfigError, match="candidate range"):
         decide(model, obs, goal, torch.tensor([False]), SearchConfig(grid=GRID),
                candidates=(5, 500))

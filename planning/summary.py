@@ -1,10 +1,12 @@
 """The numbers of a ``fwm plan`` run (``summary.json``) from its episode records.
 
 Per task: planned episodes (worlds whose expert twin failed are ``no_goal`` and not counted),
-successes, the success rate with its Wilson 95 % score interval, mean actions per success and
-the failure reasons. Over tasks (all, and per split): the mean of the task success rates, with
-the Wilson interval of the pooled episodes (equal to the mean's rate when every task has as many
-planned episodes). Decision latency: median and 90th percentile over decisions (every decision
+successes, the success rate with its Wilson 95 % score interval, mean actions per success, the
+failure reasons, the mean ensemble disagreement and the mean number of repeated actions per
+episode (a chosen (x, y) equal to the step before's: the planner trying again what it just
+did). Over tasks (all, and per split): the mean of the task success rates, with the Wilson
+interval of the pooled episodes (equal to the mean's rate when every task has as many planned
+episodes). Decision latency: median and 90th percentile over decisions (every decision
 plans all active worlds of a shard at once).
 """
 
@@ -33,6 +35,11 @@ def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def repeated_actions(chosen: list[list[float]]) -> int:
+    """How many of an episode's chosen actions equal the action just before them."""
+    return sum(a == b for a, b in zip(chosen[1:], chosen[:-1], strict=False))
+
+
 def task_summary(split: str, episodes: list[dict]) -> dict:
     """Success, interval, actions per success and reasons of one task's episodes."""
     planned = [e for e in episodes if e["reason"] != "no_goal"]
@@ -46,7 +53,9 @@ def task_summary(split: str, episodes: list[dict]) -> dict:
                 reasons={r: reasons.get(r, 0) for r in REASONS},
                 mean_disagreement=float(np.mean([d for e in planned
                                                  for d in e.get("disagreement", [])]))
-                if planned else None)
+                if planned else None,
+                mean_repeated_actions=float(np.mean([repeated_actions(e.get("chosen", []))
+                                                     for e in planned])) if planned else None)
 
 
 def pooled(tasks: dict[str, dict]) -> dict:
@@ -79,4 +88,4 @@ def summarize(cfg: Any, tasks: list, records: list[dict], delta: float,
     )
 
 
-__all__ = ["Z95", "pooled", "summarize", "task_summary", "wilson"]
+__all__ = ["Z95", "pooled", "repeated_actions", "summarize", "task_summary", "wilson"]

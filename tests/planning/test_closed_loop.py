@@ -28,7 +28,7 @@ from planning.evaluate import (
 from planning.grid_workers import ShardedDecider, grid_ranges
 from planning.oracle import OracleModel, OracleObservation
 from planning.search import Decision, Goal, SearchConfig, decide, encode_goal
-from planning.summary import wilson
+from planning.summary import repeated_actions, task_summary, wilson
 from sim.blocks import BlockType
 from sim.config import ConfigError
 from sim.env import BatchedEnv, EnvConfig
@@ -155,6 +155,18 @@ def test_wilson_interval() -> None:
     assert lo == pytest.approx(0.8882, abs=1e-3) and hi == pytest.approx(0.9785, abs=1e-3)
     assert wilson(0, 0) == (0.0, 1.0)
     assert wilson(0, 10)[0] == pytest.approx(0.0) and wilson(10, 10)[1] == pytest.approx(1.0)
+
+
+def test_task_summary_counts_repeated_actions_of_planned_episodes() -> None:
+    again = dict(task="t", success=False, reason="budget", actions=4, disagreement=[0.1],
+                 chosen=[[0.5, 0.1], [0.5, 0.1], [0.5, 0.1], [0.4, 0.0]])
+    new = dict(task="t", success=True, reason="success", actions=2, disagreement=[0.3],
+               chosen=[[0.5, 0.1], [0.4, 0.1]])
+    summary = task_summary("train", [again, new, dict(task="t", success=False,
+                                                      reason="no_goal")])
+    assert repeated_actions(again["chosen"]) == 2 and repeated_actions([]) == 0
+    assert summary["mean_repeated_actions"] == 1.0 and summary["episodes"] == 2
+    assert summary["mean_disagreement"] == pytest.approx(0.2)
 
 
 def test_planner_excludes_its_failed_picks_until_a_pick_succeeds() -> None:

@@ -141,9 +141,10 @@ class PlannerPolicy:
     ``log`` for the caller.
 
     Failed picks: a pick after which the gripper is still empty is remembered per world until
-    a pick succeeds, and while ``config.exclude_radius > 0`` the next pick decisions exclude
-    the candidates within that radius of every remembered point (one-step search has no other
-    memory: a model that predicts a grasp where none happens would choose the same pick again).
+    a pick succeeds, and while ``config.failed_pick_radius > 0`` the next pick decisions
+    exclude the candidates within that radius of every remembered point (one-step search has
+    no other memory: a model that predicts a grasp where none happens would choose the same
+    pick again).
     """
 
     def __init__(self, decider: Decider, config: SearchConfig, kinds: tuple, oracle: bool,
@@ -182,10 +183,12 @@ class PlannerPolicy:
 
     def _exclude(self, rows: np.ndarray, held: np.ndarray) -> torch.Tensor | None:
         """``(R, E, 2)`` failed picks of the empty-handed rows (NaN-padded), or None."""
+        if self.config.failed_pick_radius <= 0:
+            return None
         lists = [[] if h else self.failed.get(w, [])
                  for w, h in zip(rows.tolist(), held, strict=True)]
         most = max(map(len, lists), default=0)
-        if self.config.exclude_radius <= 0 or most == 0:
+        if most == 0:
             return None
         out = np.full((len(lists), most, 2), np.nan)
         for i, points in enumerate(lists):

@@ -233,7 +233,7 @@ def search_config(cfg: PlanConfig) -> SearchConfig:
     """The per-decision search settings of ``cfg``."""
     return SearchConfig(grid=cfg.grid, heuristic=search_heuristic(cfg.env, cfg.heuristic),
                         match_cost=cfg.match_cost, memory_budget=cfg.memory_budget,
-                        exclude_radius=cfg.failed_pick_radius)
+                        failed_pick_radius=cfg.failed_pick_radius)
 
 
 def validate(cfg: PlanConfig) -> list[Task]:
@@ -244,7 +244,6 @@ def validate(cfg: PlanConfig) -> list[Task]:
                         ("--max-actions", cfg.max_actions)):
         check_min(name, value, 1)
     check_min("--gifs", cfg.gifs, 0)
-    check_min("--failed-pick-radius", cfg.failed_pick_radius, 0)
     require(cfg.workers == 1 or cfg.grid_workers == 1, "--workers and --grid-workers cannot "
             "both exceed 1: shard the episodes or every decision's grid, not both")
     require(not (cfg.resume and cfg.overwrite), "--resume and --overwrite exclude each other")

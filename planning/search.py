@@ -41,14 +41,15 @@ class SearchConfig:
                              help="per-pair cost the object matching minimises (Alg. 1 and 3)")
     memory_budget: int = option(2**30, help="bytes of working memory per chunk of candidates")
     keep_grid: bool = option(False, help="return every candidate's heuristic (heat maps)")
-    exclude_radius: float = option(0.0, help="candidates within this distance [m] of a world's "
-                                             "excluded points are not chosen (0: none are)")
+    failed_pick_radius: float = option(0.0, help="pick candidates within this distance [m] of "
+                                       "a world's failed picks (``exclude``) are not chosen "
+                                       "(0: none are, the paper's planner)")
 
     def validate(self) -> None:
         check_choices(self)
         check_min("grid", self.grid, 2)
         check_min("memory_budget", self.memory_budget, 1)
-        check_min("exclude_radius", self.exclude_radius, 0.0)
+        check_min("failed_pick_radius", self.failed_pick_radius, 0.0)
 
 
 def default_config() -> SearchConfig:
@@ -151,7 +152,7 @@ def decide(model: PlanningModel, obs: Any, goal: Goal, holding: torch.Tensor,
     empty (pick). ``candidates = (start, stop)`` searches only that range of flat grid indices
     (a shard of the grid); ``Decision.index`` is always the global grid index. ``exclude
     (W, E, 2)`` points [m] (NaN rows: none) rule out the candidates within
-    ``config.exclude_radius`` of them (their value is +inf; a world with every candidate
+    ``config.failed_pick_radius`` of them (their value is +inf; a world with every candidate
     excluded gets the lowest one).
     """
     config.validate()
@@ -173,9 +174,9 @@ def decide(model: PlanningModel, obs: Any, goal: Goal, holding: torch.Tensor,
         values[:, s : s + chunk] = h[:, : min(chunk, total - s)]
     values = values.view(m, w, n)
     mean = values.mean(0)
-    if exclude is not None and config.exclude_radius > 0:
-        mean = mean.masked_fill(_excluded(points[start:stop], exclude, config.exclude_radius),
-                                float("inf"))
+    if exclude is not None and config.failed_pick_radius > 0:
+        near = _excluded(points[start:stop], exclude, config.failed_pick_radius)
+        mean = mean.masked_fill(near, float("inf"))
     value, best = mean.min(dim=1)  # first minimum: lowest index on ties
     worlds = torch.arange(w, device=model.device)
     return Decision(action=_candidate_actions(points, holding, worlds, best + start),

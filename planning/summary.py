@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import asdict
+from itertools import pairwise
 from typing import Any
 
 import numpy as np
@@ -37,7 +38,7 @@ def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
 
 def repeated_actions(chosen: list[list[float]]) -> int:
     """How many of an episode's chosen actions equal the action just before them."""
-    return sum(a == b for a, b in zip(chosen[1:], chosen[:-1], strict=False))
+    return sum(a == b for a, b in pairwise(chosen))
 
 
 def task_summary(split: str, episodes: list[dict]) -> dict:

@@ -29,7 +29,7 @@ def _plan(capsys, *args):
         (("{unfinished}",), "unfinished"),
         (("{run}", "--memory-budget", "1000"), "memory budget 1000 bytes cannot hold"),
         (("oracle", "--grid", "1"), "grid must be >= 2"),
-        (("oracle", "--failed-pick-radius", "-0.01"), "--failed-pick-radius must be >= 0"),
+        (("oracle", "--failed-pick-radius", "-0.01"), "failed_pick_radius must be >= 0"),
         (("oracle", "--episodes", "0"), "--episodes"),
         (("oracle", "--workers", "2", "--grid-workers", "2"), "cannot both exceed 1"),
         (("oracle", "--device", "cuda:7"), "cuda"),

@@ -179,7 +179,7 @@ def test_planner_excludes_its_failed_picks_until_a_pick_succeeds() -> None:
         zero = torch.zeros(len(holding))
         return Decision(act, torch.zeros(len(holding), dtype=torch.long), zero, zero[None])
 
-    policy = PlannerPolicy(decider, SearchConfig(exclude_radius=0.02), (BlockType.CUBE,), True)
+    policy = PlannerPolicy(decider, SearchConfig(failed_pick_radius=0.02), (BlockType.CUBE,), True)
     policy.goal, policy.active = Goal(torch.zeros(1, 2, 1, 4)), np.ones(2, bool)
 
     def act(*held: bool) -> None:

@@ -110,7 +110,7 @@ def test_excluded_points_are_never_chosen_and_shards_agree() -> None:
     nan = float("nan")
     # World 0 excludes the pick of cube 1; world 1 excludes nothing (NaN row).
     exclude = torch.tensor([[[0.53, 0.06]], [[nan, nan]]])
-    cfg = SearchConfig(grid=GRID, exclude_radius=0.035)
+    cfg = SearchConfig(grid=GRID, failed_pick_radius=0.035)
     dec = decide(model, obs, goal, holding, cfg, exclude=exclude)
     points = action_grid(GRID, dtype=torch.float64)
     assert (points[dec.index[0]] - torch.tensor([0.53, 0.06])).norm() >= 0.035
@@ -132,8 +132,8 @@ def test_bad_settings_raise_config_errors() -> None:
         decide(model, obs, goal, torch.tensor([False]), SearchConfig(grid=GRID, memory_budget=100))
     with pytest.raises(ConfigError, match="unknown heuristic"):
         decide(model, obs, goal, torch.tensor([False]), SearchConfig(heuristic="nope"))
-    with pytest.raises(ConfigError, match="exclude_radius"):
-        decide(model, obs, goal, torch.tensor([False]), SearchConfig(exclude_radius=-0.01))
+    with pytest.raises(ConfigError, match="failed_pick_radius"):
+        decide(model, obs, goal, torch.tensor([False]), SearchConfig(failed_pick_radius=-0.01))
     with pytest.raises(ConfigError, match="candidate range"):
         decide(model, obs, goal, torch.tensor([False]), SearchConfig(grid=GRID),
                candidates=(5, 500))

@@ -9,11 +9,15 @@ clipping or other cross-element operations without making them per member.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 
 import torch
 
 LEARNING_RATE = 5e-5  # paper, Appendix B ("Adam with default parameters")
+LR_SCHEDULES = ("constant", "cosine")
+"""Learning-rate schedules of the contrastive phase: the paper's constant rate, or a cosine
+decay to 0 over the run's contrastive steps (both after an optional linear warm-up)."""
 
 
 def make_optimizer(
@@ -23,3 +27,19 @@ def make_optimizer(
     if isinstance(params, torch.nn.Module):
         params = params.parameters()
     return torch.optim.Adam(params, lr=lr)
+
+
+def scheduled_lr(lr: float, schedule: str, step: int, total: int, warmup: int = 0) -> float:
+    """The learning rate of contrastive step ``step`` (0-based) of ``total``.
+
+    A linear warm-up to ``lr`` over the first ``warmup`` steps; then ``"constant"`` keeps
+    ``lr`` and ``"cosine"`` decays it along half a cosine, reaching 0 at step ``total``.
+    """
+    if schedule not in LR_SCHEDULES:
+        raise ValueError(f"unknown learning-rate schedule {schedule!r}")
+    if step < warmup:
+        return lr * (step + 1) / warmup
+    if schedule == "constant":
+        return lr
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return lr * 0.5 * (1.0 + math.cos(math.pi * progress))

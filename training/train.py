@@ -8,8 +8,9 @@ loop of one group (:func:`train_group`: :func:`setup_group`, then :func:`contras
 :func:`end_epoch` per epoch, then :func:`heads_epoch` and :func:`end_epoch`):
 
 1. **Contrastive training** for ``epochs`` epochs (paper: Adam, lr 5e-5, batch 256, 200
-   epochs): member m has seed ``seed · 10000 + m``, which initialises its weights
-   (:func:`training.model.build_model`), shuffles its batches
+   epochs; ``lr_schedule`` and ``warmup_steps`` shape the rate over the contrastive steps,
+   :func:`training.optim.scheduled_lr`): member m has seed ``seed · 10000 + m``, which
+   initialises its weights (:func:`training.model.build_model`), shuffles its batches
    (:func:`training.ensemble.member_batch_indices` with the epoch) and draws its negatives
    (a batch permutation from its own ``torch.Generator`` per epoch). The group's loss is the
    sum of the members' losses, so one Adam equals M separate Adams and the group computes
@@ -98,7 +99,7 @@ from training.loss import in_hand_loss, position_loss
 from training.metrics import squared_position_error
 from training.model import ModelConfig
 from training.model import default_config as default_model_config
-from training.optim import LEARNING_RATE, make_optimizer
+from training.optim import LEARNING_RATE, LR_SCHEDULES, make_optimizer, scheduled_lr
 from training.precision import PRECISIONS, arithmetic
 
 ABLATIONS: dict[str, dict[str, Any]] = {
@@ -148,7 +149,11 @@ class TrainConfig:
                           "vectorised; 1: in this process, more: Ray workers")
     epochs: int = option(200, help="training epochs")
     batch_size: int = option(256, help="transitions per member and step")
-    lr: float = option(LEARNING_RATE, help="Adam learning rate")
+    lr: float = option(LEARNING_RATE, help="Adam learning rate (the peak one with a schedule)")
+    lr_schedule: str = option("constant", choices=LR_SCHEDULES,
+                              help="learning rate over the contrastive steps: constant (paper) "
+                              "or cosine decay to 0 at the last epoch")
+    warmup_steps: int = option(0, help="contrastive steps of linear learning-rate warm-up")
     seed: int = option(0, help=f"run seed; member m gets seed*{MEMBER_SEED_STRIDE}+m")
     device: str = option("cpu", help="cpu or cuda (each Ray worker gets its GPU or an equal "
                          "GPU fraction); cuda:N with one worker")
@@ -197,6 +202,7 @@ def validate(cfg: TrainConfig) -> None:
                  "log_every"):
         check_min(name, getattr(cfg, name), 1)
     check_min("heads_epochs", cfg.heads_epochs, 0)
+    check_min("warmup_steps", cfg.warmup_steps, 0)
     check_min("max_retries", cfg.max_retries, 0)
     require(cfg.lr > 0 and cfg.heads_lr > 0, f"lr must be > 0, got {cfg.lr}, {cfg.heads_lr}")
     require(0 <= cfg.val_fraction < 1, f"val_fraction must be in [0, 1), got {cfg.val_fraction}")
@@ -282,6 +288,7 @@ def run_identity(cfg: TrainConfig, model_cfg: ModelConfig, manifest: dict) -> di
     """What a checkpoint must share with the run that resumes it."""
     return canonical({
         "model_config": asdict(model_cfg), "batch_size": cfg.batch_size, "lr": cfg.lr,
+        "lr_schedule": cfg.lr_schedule, "warmup_steps": cfg.warmup_steps,
         "heads_lr": cfg.heads_lr, "seed": cfg.seed, "dtype": cfg.dtype,
         "val_fraction": cfg.val_fraction,
         "data_shards": [s["sha256"] for s in manifest["shards"]],
@@ -541,6 +548,15 @@ def _resume_group(g: GroupRun, dev: torch.device) -> None:
         g.heads_epoch = 0
 
 
+def _schedule_lr(g: GroupRun, step: int) -> None:
+    """Set the contrastive optimiser's rate for contrastive step ``step`` of the run (the
+    horizon is the configured epochs, so resuming with more epochs stretches a cosine)."""
+    cfg = g.cfg
+    lr = scheduled_lr(cfg.lr, cfg.lr_schedule, step, cfg.epochs * g.n_batches, cfg.warmup_steps)
+    for group in g.opt.param_groups:
+        group["lr"] = lr
+
+
 def contrastive_epoch(g: GroupRun) -> None:
     """One epoch of contrastive (or FWM-AE) training of the whole model: every member its own
     shuffle and negatives; loss and throughput summaries every ``log_every`` steps."""
@@ -553,6 +569,7 @@ def contrastive_epoch(g: GroupRun) -> None:
     for b in range(g.n_batches):
         batch = member_batch(g.frames, g.train_t[idx[:, b]], g.dtype)
         perm = torch.stack([torch.randperm(bsz, generator=n) for n in negatives])
+        _schedule_lr(g, g.epoch * g.n_batches + b)
         loss, terms = train_step(g.ens, g.opt, batch, perm.to(batch.obs.device), cfg.precision,
                                  g.loss_fn)
         g.step += 1

@@ -133,7 +133,9 @@ def test_help_shows_each_default_from_the_config(fwm):
     proc = fwm("train", "--help")
     assert proc.returncode == 0
     text = " ".join(proc.stdout.split())
-    for needle in ("training epochs (default 200)", "Adam learning rate (default 5e-05)",
+    for needle in ("training epochs (default 200)",
+                   "Adam learning rate (the peak one with a schedule) (default 5e-05)",
+                   "(one of constant, cosine) (default constant)",
                    "latent size per object (default 32)", "(default 0.05)"):
         assert needle in text, needle
     assert "--inline" not in text

@@ -3,6 +3,7 @@ checkpoint identity, TensorBoard summaries, the frozen-model heads."""
 
 import copy
 import dataclasses
+import itertools
 import json
 import time
 
@@ -21,6 +22,7 @@ from training.checkpoint import (
 )
 from training.ensemble import VectorizedEnsemble
 from training.evaluate import position_metrics
+from training.optim import scheduled_lr
 from training.train import (
     TrainConfig,
     dataset_episode_of_transition,
@@ -137,6 +139,25 @@ def test_more_epochs_after_a_finished_run_equal_a_longer_run(train_set, tmp_path
         assert torch.equal(b["model"][name], value), name
 
 
+def test_cosine_schedule_sets_every_contrastive_step_rate(train_set, tmp_path):
+    """The logged learning rate of a cosine run with warm-up is the schedule's at every step:
+    rising over the warm-up, then falling to a small fraction by the last contrastive step;
+    the heads keep their own rate."""
+    cfg = _cfg(train_set, tmp_path / "cos", ensemble=1, batch_size=8, log_every=1, lr=1e-3,
+               lr_schedule="cosine", warmup_steps=2)
+    train(cfg)
+    total = cfg.epochs * _steps_per_epoch(train_set, cfg)
+    logged = _events(tmp_path / "cos", 0).Scalars("charts/learning_rate")
+    assert [e.step for e in logged] == list(range(1, total + 1)) and total >= 6
+    values = [e.value for e in logged]  # logged after step e.step, 0-based index e.step - 1
+    assert values == pytest.approx([scheduled_lr(1e-3, "cosine", s, total, 2)
+                                    for s in range(total)])
+    assert values[0] < values[1] == pytest.approx(1e-3) and values[-1] < 1e-4
+    assert all(a > b for a, b in itertools.pairwise(values[2:]))  # warm-up ends at step 2
+    state = load_checkpoint(group_checkpoint_path(tmp_path / "cos", 0))
+    assert state["heads_optimizer"]["param_groups"][0]["lr"] == cfg.heads_lr
+
+
 def _events(run, member: int) -> EventAccumulator:
     acc = EventAccumulator(str(run / "tensorboard" / f"member_{member:03d}"),
                            size_guidance={"scalars": 0, "images": 0})
@@ -232,6 +253,8 @@ def test_another_configuration_is_refused(trained_run):
     (dict(data=None), "data is required"),
     (dict(model={"latent_dim": 0}), "latent_dim must be >= 1"),
     (dict(device="tpu"), "unknown device 'tpu'"),
+    (dict(lr_schedule="step"), "unknown lr_schedule 'step'"),
+    (dict(warmup_steps=-1), "warmup_steps must be >= 0"),
 ])
 def test_unusable_settings_are_refused_before_any_work(train_set, tmp_path, kw, needle):
     cfg = dataclasses.replace(_cfg(train_set, tmp_path / "big"), **kw)

@@ -22,8 +22,8 @@ through the shared :class:`sim.runner.EpisodeRunner`:
 Success = the task's goal predicate holds after the step **and** every block is at rest
 (linear speed below :data:`REST_LINEAR`, angular below :data:`REST_ANGULAR`, measured after
 the primitive's settle phase). A record also holds the blocks' final centres
-(``final_positions``). Every other ending is a failure with a reason: ``not_at_rest``,
-``unstable``, ``ik_failed`` or ``budget``.
+(``final_positions``) and which one the hand holds (``final_held``). Every other ending is a
+failure with a reason: ``not_at_rest``, ``unstable``, ``ik_failed`` or ``budget``.
 """
 
 from __future__ import annotations
@@ -286,6 +286,7 @@ def plan_round(env: BatchedEnv, task: Task, model: Any, decider: Decider,
         for w in np.flatnonzero(report.done | ik):
             records[int(w)] = _ending(task, report, ik, rest, int(w), steps[int(w)])
             records[int(w)]["final_positions"] = pos[w].round(5).tolist()
+            records[int(w)]["final_held"] = env.held[w].tolist()
     _grab_frames(runner, gif, np.ones(env.nworld, bool), result)
     result.episodes = [records[w] for w in sorted(records)]
     result.latencies = [e["latency"] for e in policy.log]

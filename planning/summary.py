@@ -2,9 +2,11 @@
 
 Per task: planned episodes (worlds whose expert twin failed are ``no_goal`` and not counted),
 successes, the success rate with its Wilson 95 % score interval, mean actions per success, the
-failure reasons, the mean ensemble disagreement and the mean number of repeated actions per
+failure reasons, the mean ensemble disagreement, the mean number of repeated actions per
 episode (a chosen (x, y) equal to the step before's: the planner trying again what it just
-did). Over tasks (all, and per split): the mean of the task success rates, with the Wilson
+did) and the episodes that ended with a block outside the workspace (its centre beyond the
+action grid, where a block more than about 2 cm past the edge cannot be picked again).
+Over tasks (all, and per split): the mean of the task success rates, with the Wilson
 interval of the pooled episodes (equal to the mean's rate when every task has as many planned
 episodes). Decision latency: median and 90th percentile over decisions (every decision
 plans all active worlds of a shard at once).
@@ -21,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from planning.closed_loop import REASONS
+from sim.blocks import WORKSPACE_X, WORKSPACE_Y
 
 Z95 = 1.959964
 """Two-sided 95 % normal quantile."""
@@ -41,6 +44,18 @@ def repeated_actions(chosen: list[list[float]]) -> int:
     return sum(a == b for a, b in pairwise(chosen))
 
 
+def blocks_outside(episode: dict) -> int:
+    """How many blocks of an episode ended outside the workspace (x, y of the centre), not
+    counting a block in the hand (``final_held``)."""
+    if not episode.get("final_positions"):
+        return 0
+    xy = np.asarray(episode["final_positions"], dtype=float)[:, :2]
+    held = np.asarray(episode.get("final_held", [False] * len(xy)), dtype=bool)
+    inside = ((xy[:, 0] >= WORKSPACE_X[0]) & (xy[:, 0] <= WORKSPACE_X[1])
+              & (xy[:, 1] >= WORKSPACE_Y[0]) & (xy[:, 1] <= WORKSPACE_Y[1]))
+    return int((~inside & ~held).sum())
+
+
 def task_summary(split: str, episodes: list[dict]) -> dict:
     """Success, interval, actions per success and reasons of one task's episodes."""
     planned = [e for e in episodes if e["reason"] != "no_goal"]
@@ -56,7 +71,9 @@ def task_summary(split: str, episodes: list[dict]) -> dict:
                                                  for d in e.get("disagreement", [])]))
                 if planned else None,
                 mean_repeated_actions=float(np.mean([repeated_actions(e.get("chosen", []))
-                                                     for e in planned])) if planned else None)
+                                                     for e in planned])) if planned else None,
+                episodes_with_blocks_outside=sum(
+                    blocks_outside(e) > 0 for e in planned))
 
 
 def pooled(tasks: dict[str, dict]) -> dict:

@@ -43,7 +43,8 @@ def plan_command(args: argparse.Namespace) -> int:
     for name, t in summary["tasks"].items():
         rate = "n/a" if t["success"] is None else f"{t['success']:.0%}"
         print(f"{name}: success {rate} ({t['successes']}/{t['episodes']}, "
-              f"{t['reasons']['no_goal']} without goal)")
+              f"{t['reasons']['no_goal']} without goal, "
+              f"{t['episodes_with_blocks_outside']} ending with a block outside the workspace)")
     mean, lat = summary["mean"], summary["decision_latency_ms"]
     if mean["mean"] is not None:
         lo, hi = mean["interval"]

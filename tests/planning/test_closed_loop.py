@@ -28,7 +28,7 @@ from planning.evaluate import (
 from planning.grid_workers import ShardedDecider, grid_ranges
 from planning.oracle import OracleModel, OracleObservation
 from planning.search import Decision, Goal, SearchConfig, decide, encode_goal
-from planning.summary import repeated_actions, task_summary, wilson
+from planning.summary import blocks_outside, repeated_actions, task_summary, wilson
 from sim.blocks import BlockType
 from sim.config import ConfigError
 from sim.env import BatchedEnv, EnvConfig
@@ -59,6 +59,7 @@ def test_oracle_builds_stack4_in_the_simulator() -> None:
         assert e["heuristic"][-1] < 1.0 and e["disagreement"] == [0.0] * e["actions"]
         np.testing.assert_allclose(np.sort(np.asarray(e["final_positions"])[:, 2])[-1],
                                    0.105, atol=0.005)  # top cube of a 4-stack
+        assert e["final_held"] == [False] * env.nobj and blocks_outside(e) == 0
     assert result.heatmap.shape == (GRID, GRID) and len(result.latencies) >= 6
     assert set(REASONS) >= {e["reason"] for e in result.episodes}
 
@@ -167,6 +168,19 @@ def test_task_summary_counts_repeated_actions_of_planned_episodes() -> None:
     assert repeated_actions(again["chosen"]) == 2 and repeated_actions([]) == 0
     assert summary["mean_repeated_actions"] == 1.0 and summary["episodes"] == 2
     assert summary["mean_disagreement"] == pytest.approx(0.2)
+
+
+def test_task_summary_counts_episodes_ending_with_blocks_outside_the_workspace() -> None:
+    inside = dict(task="t", success=True, reason="success", actions=3,
+                  final_positions=[[0.36, -0.14, 0.015], [0.64, 0.149, 0.045]])
+    outside = dict(task="t", success=False, reason="budget",
+                   final_positions=[[0.714, 0.078, 0.015], [0.5, 0.0, 0.015],
+                                    [0.5, -0.151, 0.015], [0.2, 0.3, 0.4]],
+                   final_held=[False, False, False, True])  # the hand is outside too
+    no_goal = dict(task="t", success=False, reason="no_goal")
+    assert [blocks_outside(e) for e in (inside, outside, no_goal)] == [0, 2, 0]
+    episodes = [outside, inside, no_goal]
+    assert task_summary("train", episodes)["episodes_with_blocks_outside"] == 1
 
 
 def test_planner_excludes_its_failed_picks_until_a_pick_succeeds() -> None:

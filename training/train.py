@@ -284,14 +284,21 @@ def member_batch(frames: Frames, idx: torch.Tensor, dtype: torch.dtype) -> Trans
     return TransitionBatch(**out)
 
 
+LATER_IDENTITY = ("lr_schedule", "warmup_steps")
+"""Identity settings added after checkpoints were first written: they enter a run's identity
+only when not at their default, so a run from before them (which trained with the default)
+still resumes."""
+
+
 def run_identity(cfg: TrainConfig, model_cfg: ModelConfig, manifest: dict) -> dict[str, Any]:
     """What a checkpoint must share with the run that resumes it."""
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
     return canonical({
         "model_config": asdict(model_cfg), "batch_size": cfg.batch_size, "lr": cfg.lr,
-        "lr_schedule": cfg.lr_schedule, "warmup_steps": cfg.warmup_steps,
         "heads_lr": cfg.heads_lr, "seed": cfg.seed, "dtype": cfg.dtype,
         "val_fraction": cfg.val_fraction,
         "data_shards": [s["sha256"] for s in manifest["shards"]],
+        **{k: getattr(cfg, k) for k in LATER_IDENTITY if getattr(cfg, k) != defaults[k]},
     })
 
 

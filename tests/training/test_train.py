@@ -30,6 +30,7 @@ from training.train import (
     member_seed,
     resolve_model_config,
     resume_config,
+    run_identity,
     split_groups,
     split_transitions,
     train,
@@ -156,6 +157,22 @@ def test_cosine_schedule_sets_every_contrastive_step_rate(train_set, tmp_path):
     assert all(a > b for a, b in itertools.pairwise(values[2:]))  # warm-up ends at step 2
     state = load_checkpoint(group_checkpoint_path(tmp_path / "cos", 0))
     assert state["heads_optimizer"]["param_groups"][0]["lr"] == cfg.heads_lr
+
+
+def test_schedule_settings_enter_the_identity_only_off_their_default(trained_run):
+    """A run with the paper's constant rate has the identity of runs written before the
+    schedule existed, so those still resume; a cosine run's checkpoint is another one."""
+    cfg, _ = trained_run
+    path = group_checkpoint_path(cfg.out, 0)
+    stored = json.loads(load_checkpoint(path)["identity"])
+    assert not {"lr_schedule", "warmup_steps"} & set(stored)
+    ds = open_dataset(cfg.data)
+    model_cfg = resolve_model_config(cfg, ds.nobj)
+    group = {"members": stored["members"], "seeds": stored["seeds"]}
+    load_checkpoint(path, {**run_identity(cfg, model_cfg, ds.manifest), **group})
+    cosine = dataclasses.replace(cfg, lr_schedule="cosine", warmup_steps=5)
+    with pytest.raises(CheckpointError, match="lr_schedule.*warmup_steps"):
+        load_checkpoint(path, {**run_identity(cosine, model_cfg, ds.manifest), **group})
 
 
 def _events(run, member: int) -> EventAccumulator:

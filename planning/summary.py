@@ -21,9 +21,10 @@ from itertools import pairwise
 from typing import Any
 
 import numpy as np
+import torch
 
 from planning.closed_loop import REASONS
-from sim.blocks import WORKSPACE_X, WORKSPACE_Y
+from sim.observation import workspace_flags
 
 Z95 = 1.959964
 """Two-sided 95 % normal quantile."""
@@ -45,14 +46,13 @@ def repeated_actions(chosen: list[list[float]]) -> int:
 
 
 def blocks_outside(episode: dict) -> int:
-    """How many blocks of an episode ended outside the workspace (x, y of the centre), not
+    """How many blocks of an episode ended outside the workspace (the centre beyond its x, y
+    range or below the table top: :func:`sim.observation.workspace_flags` without margin), not
     counting a block in the hand (``final_held``)."""
     if not episode.get("final_positions"):
         return 0
-    xy = np.asarray(episode["final_positions"], dtype=float)[:, :2]
-    held = np.asarray(episode.get("final_held", [False] * len(xy)), dtype=bool)
-    inside = ((xy[:, 0] >= WORKSPACE_X[0]) & (xy[:, 0] <= WORKSPACE_X[1])
-              & (xy[:, 1] >= WORKSPACE_Y[0]) & (xy[:, 1] <= WORKSPACE_Y[1]))
+    inside = workspace_flags(torch.tensor(episode["final_positions"]), margin=0.0)
+    held = torch.tensor(episode.get("final_held", [False] * len(inside)))
     return int((~inside & ~held).sum())
 
 

@@ -22,6 +22,7 @@ from dataset.format import normalize_action
 from sim.config import ConfigError
 from training.checkpoint import CheckpointError, load_ensemble
 from training.ensemble import VectorizedEnsemble
+from training.loss import hinge_scale
 from training.precision import PRECISIONS as TRAIN_PRECISIONS
 from training.precision import arithmetic
 
@@ -81,6 +82,10 @@ class EnsembleModel:
     :data:`PRECISIONS`) applies to the candidate transitions only; heuristics run in float32.
     ``compile`` wraps the transition in :func:`torch.compile` (one graph per chunk shape; the
     planner pads chunks to one shape), which fuses the edge LayerNorm/ReLU/sum.
+
+    Its latents are the ensemble's divided by ``√hinge_scale`` of the run's (γ, σ)
+    (:func:`training.loss.hinge_scale`; exactly the ensemble's at C-SWM's values), so that δ and
+    Algorithm 1's costs (δ < 1 < 2) keep their meaning for a model trained with another margin.
     """
 
     def __init__(self, ensemble: VectorizedEnsemble, delta: float,
@@ -94,6 +99,9 @@ class EnsembleModel:
         self.delta = float(delta)
         self.precision = precision
         self.device = next(self.ensemble.parameters()).device
+        cfg = self.ensemble.config
+        self.latent_scale = hinge_scale(cfg.margin, cfg.sigma) ** -0.5
+        """Planning latents per ensemble latent: 1 at C-SWM's (γ, σ)."""
         net = self.ensemble.net.transition_model
         if precision == "bf16":
             net = copy.deepcopy(net).to(torch.bfloat16)
@@ -122,19 +130,23 @@ class EnsembleModel:
     @torch.no_grad()
     def encode(self, obs: torch.Tensor) -> torch.Tensor:
         obs = obs.to(self.device, torch.float32)
-        return self.ensemble.encode(obs.unsqueeze(0).expand(self.members, *obs.shape))
+        z = self.ensemble.encode(obs.unsqueeze(0).expand(self.members, *obs.shape))
+        return z * self.latent_scale
 
     @torch.no_grad()
     def predict_next(self, z: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         a = normalize_action(actions.to(z.dtype)).unsqueeze(0).expand(self.members, -1, -1)
+        z = z / self.latent_scale
         if self.precision == "bf16":
-            return self._transition(z.to(torch.bfloat16), a.to(torch.bfloat16)).float()
-        with arithmetic(self.precision, self.device):
-            return self._transition(z, a).float()
+            z_next = self._transition(z.to(torch.bfloat16), a.to(torch.bfloat16)).float()
+        else:
+            with arithmetic(self.precision, self.device):
+                z_next = self._transition(z, a).float()
+        return z_next * self.latent_scale
 
     @torch.no_grad()
     def in_hand(self, z: torch.Tensor) -> torch.Tensor:
-        return torch.sigmoid(self.ensemble.in_hand_logits(z))
+        return torch.sigmoid(self.ensemble.in_hand_logits(z / self.latent_scale))
 
     def bytes_per_prediction(self, num_objects: int) -> int:
         cfg = self.ensemble.config

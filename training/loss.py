@@ -23,6 +23,14 @@ MARGIN = 1.0  # γ (hinge margin), C-SWM default; the paper gives no value
 SIGMA = 0.5  # σ (energy scale), C-SWM default; the paper gives no value
 
 
+def hinge_scale(margin: float, sigma: float) -> float:
+    """2σ²γ, the squared latent distance beyond which the hinge stops pushing negatives apart,
+    relative to its value at C-SWM's (γ, σ). The loss at (γ, σ) is, up to the network's biases,
+    the loss at C-SWM's values of latents √(this) times larger, so squared-distance thresholds
+    tuned at C-SWM's values (the planner's δ) apply to latents divided by √(this)."""
+    return margin * sigma**2 / (MARGIN * SIGMA**2)
+
+
 def random_batch_perm(
     lead: tuple[int, ...] | torch.Size,
     batch: int,

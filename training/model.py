@@ -54,6 +54,7 @@ from torch import nn
 
 from dataset.format import RGB_CHANNELS
 from sim.config import option
+from training.loss import MARGIN, SIGMA
 
 # Channel layout of a 14-channel object image: per view [R, G, B, x→, y↓, x←, y↑].
 COORD_CHANNELS: tuple[int, ...] = (3, 4, 5, 6, 10, 11, 12, 13)
@@ -80,9 +81,11 @@ class ModelConfig:
     factored: bool = True  # False: "No Factorization" (monolithic latent + MLP transition)
     num_objects: int | None = None  # required when factored=False
     loss: str = "contrastive"  # or "ae" (FWM-AE, Embed-to-Control style loss)
-    # contrastive loss (paper leaves the values unstated; C-SWM defaults)
-    margin: float = 1.0  # γ
-    sigma: float = 0.5  # σ
+    # contrastive loss (the paper leaves both unstated; C-SWM's defaults). Under Adam they are one
+    # knob: the loss is 1/(2σ²)·[d⁺ + max(0, 2σ²γ − d⁻)], and Adam ignores the 1/(2σ²) scale
+    margin: float = option(MARGIN, help="hinge margin γ of the contrastive loss (C-SWM's 1; "
+                           "σ fixed, so the margin on squared latent distances is 2σ²γ)")
+    sigma: float = SIGMA  # σ
     # AE loss weights: reconstruction of s^t, of s^{t+1} from ẑ, latent L2 ||ẑ − z'||²
     ae_recon_weight: float = 1.0
     ae_pred_recon_weight: float = 1.0

@@ -95,7 +95,7 @@ from training.checkpoint import (
     save_checkpoint,
 )
 from training.ensemble import VectorizedEnsemble, member_batch_indices
-from training.loss import in_hand_loss, position_loss
+from training.loss import MARGIN, in_hand_loss, position_loss
 from training.metrics import squared_position_error
 from training.model import ModelConfig
 from training.model import default_config as default_model_config
@@ -192,7 +192,8 @@ def default_config(**overrides: Any) -> TrainConfig:
 
 
 MODEL_OPTIONS = ("latent_dim", "hidden_dim")
-"""The :class:`training.model.ModelConfig` fields ``fwm train`` sets (into ``model``)."""
+"""The integer :class:`training.model.ModelConfig` fields ``fwm train`` sets (into ``model``);
+``--margin`` is the float one."""
 
 
 def validate(cfg: TrainConfig) -> None:
@@ -216,6 +217,8 @@ def validate(cfg: TrainConfig) -> None:
     for name in MODEL_OPTIONS:
         if name in cfg.model:
             check_min(name, cfg.model[name], 1)
+    margin = cfg.model.get("margin", MARGIN)
+    require(margin > 0, f"margin must be > 0, got {margin}")
     check_device(cfg.device)
 
 

@@ -119,6 +119,7 @@ def test_ctrl_c_keeps_the_last_epoch_and_resume_finishes(data, tmp_path):
         (("--device", "cuda:3"), "cuda"),
         (("--val-fraction", "1.5"), "val_fraction"),
         (("--dtype", "float16"), "--dtype"),
+        (("--margin", "-1"), "margin must be > 0"),
     ],
 )
 def test_bad_training_input_gives_one_line_and_exit_code_2(fwm, data, tmp_path, args, needle):
@@ -136,9 +137,19 @@ def test_help_shows_each_default_from_the_config(fwm):
     for needle in ("training epochs (default 200)",
                    "Adam learning rate (the peak one with a schedule) (default 5e-05)",
                    "(one of constant, cosine) (default constant)",
-                   "latent size per object (default 32)", "(default 0.05)"):
+                   "latent size per object (default 32)", "(default 0.05)",
+                   "latent distances is 2σ²γ) (default 1.0)"):
         assert needle in text, needle
     assert "--inline" not in text
+
+
+def test_model_options_reach_the_model_config(tmp_path):
+    from fwm.cli import build_parser
+    from fwm.commands.train import _train_config
+
+    args = build_parser().parse_args(["train", "--data", str(tmp_path), "--out",
+                                      str(tmp_path / "r"), "--margin", "4", "--latent-dim", "16"])
+    assert _train_config(args).model == {"latent_dim": 16, "margin": 4.0}
 
 
 def test_missing_data_and_nothing_to_resume(fwm, tmp_path):

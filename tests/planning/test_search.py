@@ -168,6 +168,31 @@ def test_ensemble_model_scores_like_the_ensemble(tmp_path, fake_run) -> None:
         assert dec.index[w] == ref.argmin()
 
 
+@pytest.mark.parametrize("margin", [1.0, 16.0])
+def test_planning_latents_are_in_units_of_the_default_margin(margin: float) -> None:
+    from training.ensemble import VectorizedEnsemble
+    from training.model import default_config
+
+    cfg = default_config(latent_dim=8, hidden_dim=32, head_hidden=16, margin=margin)
+    ens = VectorizedEnsemble(cfg, seeds=[0, 1]).eval()
+    model = EnsembleModel(ens, delta=0.5)
+    scale = (1.0 / margin) ** 0.5  # σ at its default: 2σ²γ is 16 times C-SWM's at γ = 16
+    assert model.latent_scale == scale
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(3, 3, 14, 18, 18, generator=g)
+    acts = torch.tensor([[0.4, 0.0, 0.0], [0.5, 0.1, 1.0], [0.6, -0.1, 0.0]])
+    with torch.no_grad():
+        z = ens.encode(obs.unsqueeze(0).expand(2, *obs.shape))
+        z_next = ens.net.transition_model(z, normalize_action(acts).expand(2, -1, -1))
+        held = torch.sigmoid(ens.in_hand_logits(z_next))
+    zs = model.encode(obs)
+    if margin == 1.0:  # C-SWM's values: the ensemble's latents, bit for bit
+        assert torch.equal(zs, z)
+    torch.testing.assert_close(zs, z * scale)
+    torch.testing.assert_close(model.predict_next(zs, acts), z_next * scale)
+    torch.testing.assert_close(model.in_hand(model.predict_next(zs, acts)), held)
+
+
 def test_ensemble_model_refuses_bad_runs(tmp_path, fake_run) -> None:
     fake_run(tmp_path / "a")
     with pytest.raises(ConfigError, match="exceeds the ensemble's 3 members"):

@@ -115,6 +115,19 @@ def test_contrastive_loss_definition():
     torch.testing.assert_close(energy(z, zn, object_reduction="sum"), 3 * energy(z, zn))
 
 
+def test_sigma_only_scales_the_loss_of_margin_2_sigma_squared_gamma():
+    """What ``ModelConfig.margin``'s help says: (γ, σ) is the loss of margin 2σ²γ at 2σ² = 1
+    scaled by 1/(2σ²), a scale Adam does not see; so γ alone is swept."""
+    g = torch.Generator().manual_seed(1)
+    z, zn, zp = (torch.randn(6, 4, 5, generator=g) for _ in range(3))
+    perm = torch.tensor([3, 0, 5, 1, 2, 4])
+    for gamma, sigma in [(1.0, 0.5), (16.0, 0.5), (4.0, 2.0)]:
+        s2 = 2 * sigma**2
+        loss, _ = contrastive_loss(z, zn, zp, perm, margin=gamma, sigma=sigma)
+        unit, _ = contrastive_loss(z, zn, zp, perm, margin=s2 * gamma, sigma=0.5**0.5)
+        torch.testing.assert_close(loss, unit / s2)
+
+
 @pytest.mark.parametrize("loss", ["contrastive", "ae"])
 def test_loss_decreases_on_learnable_problem(small_config, loss, make_batch):
     """Next state = deterministic function of (state, action): a pick moves nothing, a place

@@ -269,6 +269,7 @@ def test_another_configuration_is_refused(trained_run):
     (dict(resume=True, overwrite=True), "exclude each other"),
     (dict(data=None), "data is required"),
     (dict(model={"latent_dim": 0}), "latent_dim must be >= 1"),
+    (dict(model={"margin": 0.0}), "margin must be > 0"),
     (dict(device="tpu"), "unknown device 'tpu'"),
     (dict(lr_schedule="step"), "unknown lr_schedule 'step'"),
     (dict(warmup_steps=-1), "warmup_steps must be >= 0"),

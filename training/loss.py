@@ -10,17 +10,20 @@ Contrastive loss (paper eq. 4, following C-SWM, Kipf et al. 2020)::
     L       = H(ẑ^{t+1}, z^{t+1}) + max(0, γ − H(z^t, z̄))
 
 with the negative ``z̄`` obtained by permuting the batch of encoded current states. The paper
-does not state γ and σ; the defaults are C-SWM's (γ = 1, σ = 0.5), which the paper's loss is
-taken from. ``negative_anchor="next"`` compares the negative with ``z^{t+1}`` instead, and
-``object_reduction="sum"`` drops the 1/K.
+does not state γ and σ; σ = 0.5 is C-SWM's (whose loss the paper takes), γ = 16 replaces
+C-SWM's 1 (:data:`MARGIN`). ``negative_anchor="next"`` compares the negative with ``z^{t+1}``
+instead, and ``object_reduction="sum"`` drops the 1/K.
 """
 
 from __future__ import annotations
 
 import torch
 
-MARGIN = 1.0  # γ (hinge margin), C-SWM default; the paper gives no value
+CSWM_MARGIN = 1.0  # γ of C-SWM, whose loss the paper takes; the paper gives no value
 SIGMA = 0.5  # σ (energy scale), C-SWM default; the paper gives no value
+MARGIN = 16.0
+"""Default γ: on the CPU the model starts to rank after 7 epochs instead of C-SWM's 24–27, with a
+lower RMSE at equal steps (``benchmarks/RESULTS.md``, "the hinge margin γ")."""
 
 
 def hinge_scale(margin: float, sigma: float) -> float:
@@ -28,7 +31,7 @@ def hinge_scale(margin: float, sigma: float) -> float:
     relative to its value at C-SWM's (γ, σ). The loss at (γ, σ) is, up to the network's biases,
     the loss at C-SWM's values of latents √(this) times larger, so squared-distance thresholds
     tuned at C-SWM's values (the planner's δ) apply to latents divided by √(this)."""
-    return margin * sigma**2 / (MARGIN * SIGMA**2)
+    return margin * sigma**2 / (CSWM_MARGIN * SIGMA**2)
 
 
 def random_batch_perm(

@@ -81,9 +81,9 @@ class ModelConfig:
     factored: bool = True  # False: "No Factorization" (monolithic latent + MLP transition)
     num_objects: int | None = None  # required when factored=False
     loss: str = "contrastive"  # or "ae" (FWM-AE, Embed-to-Control style loss)
-    # contrastive loss (the paper leaves both unstated; C-SWM's defaults). Under Adam they are one
+    # contrastive loss (the paper leaves both unstated; σ is C-SWM's). Under Adam they are one
     # knob: the loss is 1/(2σ²)·[d⁺ + max(0, 2σ²γ − d⁻)], and Adam ignores the 1/(2σ²) scale
-    margin: float = option(MARGIN, help="hinge margin γ of the contrastive loss (C-SWM's 1; "
+    margin: float = option(MARGIN, help="hinge margin γ of the contrastive loss (C-SWM: 1; "
                            "σ fixed, so the margin on squared latent distances is 2σ²γ)")
     sigma: float = SIGMA  # σ
     # AE loss weights: reconstruction of s^t, of s^{t+1} from ẑ, latent L2 ||ẑ − z'||²

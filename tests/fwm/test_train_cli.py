@@ -138,7 +138,7 @@ def test_help_shows_each_default_from_the_config(fwm):
                    "Adam learning rate (the peak one with a schedule) (default 5e-05)",
                    "(one of constant, cosine) (default constant)",
                    "latent size per object (default 32)", "(default 0.05)",
-                   "latent distances is 2σ²γ) (default 1.0)"):
+                   "latent distances is 2σ²γ) (default 16.0)"):
         assert needle in text, needle
     assert "--inline" not in text
 

@@ -17,8 +17,10 @@ from fwm.cli import main
 from training.checkpoint import group_checkpoint_path, load_checkpoint
 
 TRAIN_ARGS = ("--ensemble", "2", "--epochs", "1", "--batch-size", "16", "--latent-dim", "8",
-              "--hidden-dim", "32", "--heads-epochs", "1", "--dtype", "float64", "--seed", "2")
-"""The recorded ``fwm train`` options (then with ``--inline``, now implied by one worker)."""
+              "--hidden-dim", "32", "--heads-epochs", "1", "--dtype", "float64", "--seed", "2",
+              "--margin", "1")
+"""The recorded ``fwm train`` options (then with ``--inline``, now implied by one worker; the
+margin was then C-SWM's 1, not yet an option)."""
 RECORDED_THREADS = 2
 """torch threads of the recording (a 2-core machine); reductions depend on the thread count."""
 REL = 1e-9

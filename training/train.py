@@ -235,9 +235,13 @@ def split_groups(members: int, workers: int) -> list[list[int]]:
 
 
 def resolve_model_config(cfg: TrainConfig, num_objects: int) -> ModelConfig:
-    """The model of ``cfg``: the ablation's switches plus the ``cfg.model`` overrides."""
+    """The model of ``cfg``: the ablation's switches plus the ``cfg.model`` overrides. A resumed
+    run starts from its own model (``config.json``), so that a default changed since it was
+    written (the margin, 2026-12-18) leaves it resumable; ``cfg.model`` still overrides it."""
     check_choice("ablation", cfg.ablation, ABLATIONS)
-    over = {**ABLATIONS[cfg.ablation], **cfg.model}
+    stored = Path(cfg.out) / "config.json" if cfg.resume else None
+    own = json.loads(stored.read_text())["model_config"] if stored and stored.is_file() else {}
+    over = {**ABLATIONS[cfg.ablation], **own, **cfg.model}
     if not over.get("factored", True):
         over.setdefault("num_objects", num_objects)
     return default_model_config(**over)

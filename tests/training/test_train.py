@@ -159,6 +159,25 @@ def test_cosine_schedule_sets_every_contrastive_step_rate(train_set, tmp_path):
     assert state["heads_optimizer"]["param_groups"][0]["lr"] == cfg.heads_lr
 
 
+def test_a_run_resumes_with_its_own_model_after_a_default_changed(train_set, tmp_path):
+    """A run written when C-SWM's margin 1 was the default (its ``model`` overrides lack the
+    margin) resumes on its own model, not on today's default; a given override still counts."""
+    cfg = _cfg(train_set, tmp_path / "old", ensemble=1, epochs=1, model={**SMALL, "margin": 1.0})
+    train(cfg)
+    config = json.loads((tmp_path / "old" / "config.json").read_text())
+    config["train"]["model"] = SMALL  # as such a run stored it
+    (tmp_path / "old" / "config.json").write_text(json.dumps(config))
+    resumed = train(resume_config(tmp_path / "old", epochs=2, progress=False))
+    assert not resumed["interrupted"]
+    config = json.loads((tmp_path / "old" / "config.json").read_text())
+    assert config["model_config"]["margin"] == 1.0
+    assert load_checkpoint(group_checkpoint_path(tmp_path / "old", 0))["epoch"] == 2
+    other = dataclasses.replace(resume_config(tmp_path / "old", progress=False),
+                                model={"margin": 4.0})
+    with pytest.raises(ConfigError, match="another configuration"):
+        train(other)
+
+
 def test_schedule_settings_enter_the_identity_only_off_their_default(trained_run):
     """A run with the paper's constant rate has the identity of runs written before the
     schedule existed, so those still resume; a cosine run's checkpoint is another one."""

@@ -133,7 +133,8 @@ def fake_run() -> Callable[..., object]:
     from training.ensemble import VectorizedEnsemble
     from training.model import default_config
 
-    small = default_config(latent_dim=8, hidden_dim=32, head_hidden=16)
+    # C-SWM's margin: the planner sees these latents unscaled (EnsembleModel.latent_scale 1)
+    small = default_config(latent_dim=8, hidden_dim=32, head_hidden=16, margin=1.0)
 
     def make(path: Path, env: str = "cubes", nobj: int = 3, epoch: int = 1) -> object:
         path.mkdir(parents=True, exist_ok=True)

@@ -95,7 +95,7 @@ from training.checkpoint import (
     save_checkpoint,
 )
 from training.ensemble import VectorizedEnsemble, member_batch_indices
-from training.loss import MARGIN, in_hand_loss, position_loss
+from training.loss import in_hand_loss, position_loss
 from training.metrics import squared_position_error
 from training.model import ModelConfig
 from training.model import default_config as default_model_config
@@ -192,8 +192,7 @@ def default_config(**overrides: Any) -> TrainConfig:
 
 
 MODEL_OPTIONS = ("latent_dim", "hidden_dim")
-"""The integer :class:`training.model.ModelConfig` fields ``fwm train`` sets (into ``model``);
-``--margin`` is the float one."""
+"""The integer :class:`training.model.ModelConfig` options of ``fwm train`` (each at least 1)."""
 
 
 def validate(cfg: TrainConfig) -> None:
@@ -217,8 +216,8 @@ def validate(cfg: TrainConfig) -> None:
     for name in MODEL_OPTIONS:
         if name in cfg.model:
             check_min(name, cfg.model[name], 1)
-    margin = cfg.model.get("margin", MARGIN)
-    require(margin > 0, f"margin must be > 0, got {margin}")
+    if "margin" in cfg.model:
+        require(cfg.model["margin"] > 0, f"margin must be > 0, got {cfg.model['margin']}")
     check_device(cfg.device)
 
 
@@ -234,13 +233,18 @@ def split_groups(members: int, workers: int) -> list[list[int]]:
     return [a.tolist() for a in np.array_split(np.arange(members), min(workers, members))]
 
 
+def resumed_run_config(cfg: TrainConfig) -> dict[str, Any]:
+    """``config.json`` of the run ``cfg`` resumes; ``{}`` for a new run or one not written yet."""
+    path = Path(cfg.out) / "config.json"
+    return json.loads(path.read_text()) if cfg.resume and path.is_file() else {}
+
+
 def resolve_model_config(cfg: TrainConfig, num_objects: int) -> ModelConfig:
     """The model of ``cfg``: the ablation's switches plus the ``cfg.model`` overrides. A resumed
     run starts from its own model (``config.json``), so that a default changed since it was
     written (the margin, 2026-12-18) leaves it resumable; ``cfg.model`` still overrides it."""
     check_choice("ablation", cfg.ablation, ABLATIONS)
-    stored = Path(cfg.out) / "config.json" if cfg.resume else None
-    own = json.loads(stored.read_text())["model_config"] if stored and stored.is_file() else {}
+    own = resumed_run_config(cfg).get("model_config", {})
     over = {**ABLATIONS[cfg.ablation], **own, **cfg.model}
     if not over.get("factored", True):
         over.setdefault("num_objects", num_objects)
@@ -745,8 +749,9 @@ def _run_groups(cfg: TrainConfig, run: Path, ds: Dataset, model_cfg: ModelConfig
                 ) -> list[list[int]]:
     """The member groups of the run in ``run``: a resumed run's (its checkpoints checked here,
     not inside a worker), else new ones (``run`` cleared for ``overwrite``)."""
-    if cfg.resume and (run / "config.json").is_file():
-        groups = json.loads((run / "config.json").read_text())["groups"]
+    stored = resumed_run_config(cfg)
+    if stored:
+        groups = stored["groups"]
         identity = run_identity(cfg, model_cfg, ds.manifest)
         for g, members in enumerate(groups):
             if group_checkpoint_path(run, g).exists():

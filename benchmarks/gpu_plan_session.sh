@@ -11,7 +11,8 @@
 #   bash benchmarks/gpu_plan_session.sh oracle-cubes    # oracle closed loop, 5 Cubes tasks
 #   bash benchmarks/gpu_plan_session.sh oracle-shapes   # oracle closed loop, 16 Shapes tasks
 #   bash benchmarks/gpu_plan_session.sh wait-train      # wait for train-bg, copy its summary
-#   bash benchmarks/gpu_plan_session.sh sweep           # δ grid search on stack4 (trained run)
+#   bash benchmarks/gpu_plan_session.sh sweep           # δ grid search on stack4 (trained run;
+#                                                       # FPR=0.02: --failed-pick-radius)
 #   bash benchmarks/gpu_plan_session.sh table3          # trained ensemble: 20 / 10 / 1, L²
 #   bash benchmarks/gpu_plan_session.sh solver          # issue 10: solver settings sweep
 # Several stages may be given in one call: bash benchmarks/gpu_plan_session.sh train-bg oracle-cubes
@@ -60,7 +61,8 @@ for stage in "${@:-throughput}"; do
     sweep)
       python benchmarks/plan_delta_sweep.py $D/run --env cubes --task stack4 \
         --episodes ${SWEEP_EPISODES:=20} --worlds ${SWEEP_EPISODES} --grid ${GRID:=100} \
-        --deltas ${DELTAS:=0.1 0.3 1 3} --device $DEV --write --runs $D/sweep \
+        --deltas ${DELTAS:=0.1 0.3 1 3} --failed-pick-radius ${FPR:-0} --device $DEV --write \
+        --runs $D/sweep \
         --out "$OUT/delta_sweep.json" 2>&1 | grep -v '^plan \|^Module ' | tee -a "$OUT/session.log" ;;
     table3)
       for m in ${TABLE3_MEMBERS:=20 10 1}; do

@@ -16,7 +16,7 @@ import json
 from pathlib import Path
 
 from dataset.fileio import atomic_write_text
-from planning.evaluate import PLANNING_FILE, PlanConfig, run_plan
+from planning.evaluate import PLANNING_FILE, PlanConfig, default_config, run_plan
 
 
 def parse_args() -> argparse.Namespace:
@@ -29,6 +29,9 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--worlds", type=int, default=40)
     p.add_argument("--grid", type=int, default=100)
     p.add_argument("--members", type=int, nargs="*", default=None)
+    p.add_argument("--failed-pick-radius", type=float,
+                   default=default_config().failed_pick_radius,
+                   help="as fwm plan's (m; 0: off, the paper's planner)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", required=True, help="JSON results")
     p.add_argument("--runs", default=None, help="plan directories (default: OUT's stem + _runs)")
@@ -54,10 +57,11 @@ def main() -> None:
         cfg = PlanConfig(model=args.run, env=args.env, tasks=(args.task,),
                          episodes=args.episodes, worlds=args.worlds, grid=args.grid,
                          members=tuple(args.members) if args.members else None, delta=delta,
-                         device=args.device, out=str(d), gifs=0,
-                         resume=(d / "config.json").is_file())
+                         failed_pick_radius=args.failed_pick_radius, device=args.device,
+                         out=str(d), gifs=0, resume=(d / "config.json").is_file())
         t = run_plan(cfg)["tasks"][args.task]
-        rows.append(dict(delta=delta, success=t["success"], episodes=t["episodes"],
+        rows.append(dict(delta=delta, failed_pick_radius=args.failed_pick_radius,
+                         success=t["success"], episodes=t["episodes"],
                          interval=t["interval"], actions_per_success=t["actions_per_success"],
                          reasons=t["reasons"]))
         atomic_write_text(out, json.dumps(dict(run=args.run, task=args.task, rows=rows),

@@ -9,10 +9,14 @@
 #   torch         compiled decision latency of the GNN formulations $VARIANTS (gnn_variants.py),
 #                 20 and 1 members (torch only)
 #   train-speed   the compiled training step, 20 members (torch only)
-#   cold          collect_throughput.py, 8,192 worlds, empty kernel cache (start-up + rate)
-#   warm          the same in a new process, kernel cache filled by `cold` (warm start-up)
+#   cold          collect_throughput.py, 8,192 worlds ($COLLECT_WORLDS: one row per count), in
+#                 a new empty kernel cache /tmp/cold-cache (start-up + rate)
 #   aot           the same with only the kernels of `fwm sim kernels` (built on a CPU, carried as
-#                 .offline-gpu/warp-cache.tar.xz) in the cache: what they save of a cold start
+#                 .offline-gpu/warp-cache.tar.xz) in a new cache /tmp/aot-cache: what they save
+#                 of a cold start
+#   warm          the same in a new process, in the cache the last `cold` or `aot` filled (warm
+#                 start-up); e.g. COLLECT_WORLDS="10240 20480 32768" TAG=wide for fuller waves
+#                 (TAG names the JSON: collect_warm_wide.json)
 #   pipeline-bg   fwm pipeline --preset cubes-paper (+ $OVERRIDES) in the background
 #   wait-collect  wait until the pipeline's collect step has finished
 #   experts-bg    optimal expert, 21 tasks x $EPISODES episodes, on MJWarp (solver_sweep.py), in
@@ -68,18 +72,21 @@ for stage in "$@"; do
       for v in committed ${AB:+ab}; do
         ( [ $v = ab ] && export PYTHONPATH=$AB:$PYTHONPATH
           python benchmarks/train_throughput.py --device $DEV --members 20 --batches 10 \
-            --warmup 2 --precisions tf32 bf16-autocast --compile \
+            --warmup 2 --precisions bf16-autocast tf32 --compile \
             --out "$OUT/train_throughput_compile_$v.json" ) 2>&1 | grep -v 'Warning\|check(' \
           | tee -a "$OUT/session.log"
       done ;;
     cold|warm|aot)  # issue 10's goal: 200k transitions in <= 2 min, start-up included
-      if [ $stage = aot ]; then
-        rm -rf /tmp/aot-cache && mkdir -p /tmp/aot-cache
-        tar -xJf .offline-gpu/warp-cache.tar.xz -C /tmp/aot-cache || exit 2
-      fi
-      ( [ $stage = aot ] && export WARP_CACHE_PATH=/tmp/aot-cache
+      case $stage in  # each names its kernel cache; Warp's default cache is never used
+        cold) rm -rf /tmp/cold-cache && mkdir -p /tmp/cold-cache && echo /tmp/cold-cache >$Q/cache ;;
+        aot) rm -rf /tmp/aot-cache && mkdir -p /tmp/aot-cache && echo /tmp/aot-cache >$Q/cache
+          tar -xJf .offline-gpu/warp-cache.tar.xz -C /tmp/aot-cache || exit 2 ;;
+        warm) [ -s $Q/cache ] || { log "warm needs cold or aot earlier on this machine"; exit 2; } ;;
+      esac
+      log "kernel cache $(cat $Q/cache): $(find $(cat $Q/cache) -name '*.meta' | wc -l) modules"
+      ( export WARP_CACHE_PATH=$(cat $Q/cache)
         python benchmarks/collect_throughput.py --device $DEV --worlds ${COLLECT_WORLDS:-8192} \
-          --transitions ${COLLECT_TRANSITIONS:-204800} --out "$OUT/collect_${stage}.json" ) 2>&1 \
+          --transitions ${COLLECT_TRANSITIONS:-204800} --out "$OUT/collect_${stage}${TAG:+_$TAG}.json" ) 2>&1 \
         | tr '\r' '\n' | grep -v '^Module \|it/s\]$' | tee -a "$OUT/session.log" ;;
     pipeline-bg)
       bg pipeline "python -m fwm pipeline --preset cubes-paper --device $DEV --out $Q/run \

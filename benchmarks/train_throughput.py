@@ -6,7 +6,9 @@ untimed ones) of
 - **vectorised**: one :class:`training.ensemble.VectorizedEnsemble` of M members, one Adam,
   one step per batch for all members (what a ``fwm train`` worker does);
 - **sequential**: the same M members (same seeds) as M ensembles of one, trained one after
-  the other on the same device, each for the same number of steps;
+  the other on the same device, each for the same number of steps, eager, in the first of
+  ``--precisions`` (so ``speedup`` compares like with like: the vectorised eager step in that
+  precision against it);
 
 with the training step of :func:`training.train.train_step` and per-member batches built as in
 training (:func:`training.train.member_batch` from ``--data``, or from a pool of random object
@@ -111,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", help="transitions dataset to draw batches from (else random)")
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
     p.add_argument("--precisions", nargs="+", default=["fp32"], choices=PRECISIONS,
-                   help="vectorised step timed in each (sequential: fp32 only)")
+                   help="vectorised step timed in each (sequential: the first, eager)")
     p.add_argument("--compile", action="store_true",
                    help="also time each precision with the loss compiled (PRECISION+compile)")
     p.add_argument("--out", help="JSON results file")
@@ -138,10 +140,11 @@ def main(argv: list[str] | None = None) -> int:
         for s in seeds:
             one = VectorizedEnsemble(cfg, [s]).to(device)
             seq += time_steps(one, get_batch, pool, args.batch_size, args.batches, args.warmup,
-                              device)
+                              device, args.precisions[0])
             del one
         samples = m * args.batches * args.batch_size
-        rows.append({"members": m, "vectorised_s": vec, "sequential_s": seq,
+        rows.append({"members": m, "sequential_precision": args.precisions[0],
+                     "vectorised_s": vec, "sequential_s": seq,
                      "vectorised_samples_per_s": samples / vec,
                      "sequential_samples_per_s": samples / seq, "speedup": seq / vec,
                      **{f"vectorised_{p}_samples_per_s": samples / t for p, t in vec_by.items()}})

@@ -4,6 +4,10 @@ Every task describes one structure as a list of :class:`Part` (one block each, i
 bottom level first, within a level row by row) plus a list of :class:`Relation` that a world
 state must satisfy. :func:`goal_reached` searches, per world and vectorised over worlds, for an
 assignment of the world's objects (matched by kind) to the parts that satisfies every relation.
+For a task with many assignments (the Cubes tasks), a count rules out most worlds first: each
+relation implies a one-object condition for each of its parts (on the table, above or under
+another object, side by side with one), and a world needs as many distinct objects meeting them
+as the structure has parts of that kind and those conditions.
 
 Layout conventions (used by the experts to build a structure): a structure is built along
 world y (its "row" direction). Neighbours in a row are ``ROW_SPACING`` = 3.45 cm apart (0.45 cm
@@ -66,7 +70,7 @@ from __future__ import annotations
 import itertools
 import re
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -423,6 +427,24 @@ class _Geometry:
         self.on = self.above & (dist_xy <= STACK_XY_TOL)
         self.side = (np.abs(d[..., 2]) < SIDE_MAX_DZ) & (np.linalg.norm(d, axis=-1) < SIDE_MAX_DIST)
 
+    def take(self, w: np.ndarray) -> _Geometry:
+        """The same matrices for the worlds ``w`` only."""
+        out = object.__new__(_Geometry)
+        for name in ("xy", "ok", "table", "above", "on", "side"):
+            setattr(out, name, getattr(self, name)[w])
+        return out
+
+    @cached_property
+    def unary(self) -> dict[str, np.ndarray]:
+        """(W, K) bool per one-object condition that a relation implies for one of its parts
+        (of objects that may belong to a structure at all): on the table; above an object;
+        under an object; side by side with another."""
+        ok = self.ok
+        pair = ok[:, :, None] & ok[:, None, :]
+        side = self.side & pair & ~np.eye(ok.shape[1], dtype=bool)
+        return dict(table=ok & self.table, upper=(self.above & pair).any(axis=2),
+                    lower=(self.above & pair).any(axis=1), side=side.any(axis=2))
+
     def _mid(self, w, u, a, b):
         """(Q,) bool: object u's centre is within STACK_XY_TOL of the midpoint of a and b."""
         xy = self.xy
@@ -500,19 +522,66 @@ def goal_reached(task: Task, kinds, pos, quat, held) -> np.ndarray:
     return _reached(task, kinds, _Geometry(kinds, pos, quat, held))
 
 
+PREFILTER_MIN_ASSIGNMENTS = 128
+"""Tasks with at least this many assignments are pre-filtered by counts (:func:`_candidates`):
+the Cubes tasks (360 and 720), where it makes the zero-shot check ~4x faster; with the few
+assignments of a Shapes task (at most 24) the full search is cheaper than the count."""
+
+_IMPLIED = {"table": ("table",), "on": ("upper", "lower"), "on2": ("upper", "lower", "lower"),
+            "pair_on": ("upper", "upper", "lower"), "side": ("side", "side"),
+            "row": ("side", "side", "side"), "parallel": ()}
+"""What each relation implies for each of its parts alone (:attr:`_Geometry.unary`)."""
+
+
+@lru_cache(maxsize=256)
+def _part_conditions(task: Task) -> tuple[tuple[str, ...], ...]:
+    """Per part, the one-object conditions its relations imply (sorted, no repeats)."""
+    need: list[set[str]] = [set() for _ in task.parts]
+    for rel in task.relations:
+        for part, cond in zip(rel.parts, _IMPLIED[rel.name], strict=False):  # parallel: none
+            need[part].add(cond)
+    return tuple(tuple(sorted(n)) for n in need)
+
+
+def _candidates(task: Task, kinds, geo: _Geometry) -> tuple[np.ndarray, np.ndarray]:
+    """The worlds that may reach ``task`` and, for them, (W', K, nparts) which objects may play
+    each part. Parts of one kind and one set of conditions need as many distinct objects that
+    meet them: a count that rules out most worlds before the search over assignments."""
+    unary, conds = geo.unary, _part_conditions(task)
+    kind_of = np.asarray([int(k) for k in kinds])
+    may = np.empty((*geo.ok.shape, task.nparts), dtype=bool)
+    for p, part in enumerate(task.parts):
+        m = geo.ok & (kind_of == int(part.kind))[None]
+        for c in conds[p]:
+            m = m & unary[c]
+        may[..., p] = m
+    alive = np.ones(geo.ok.shape[0], dtype=bool)
+    for key in set(zip(task.kinds, conds, strict=True)):
+        group = [p for p in range(task.nparts) if (task.kinds[p], conds[p]) == key]
+        alive &= may[..., group[0]].sum(axis=1) >= len(group)
+    w = np.flatnonzero(alive)
+    return w, may[w]
+
+
 def _reached(task: Task, kinds, geo: _Geometry) -> np.ndarray:
     a = _assignments(task, tuple(int(k) for k in kinds))
-    nworld = geo.ok.shape[0]
+    out = np.zeros(geo.ok.shape[0], dtype=bool)
     if a.shape[0] == 0:
-        return np.zeros(nworld, dtype=bool)
-    ok = np.all(geo.ok[:, a], axis=-1)  # (W, P)
+        return out
+    if a.shape[0] >= PREFILTER_MIN_ASSIGNMENTS:
+        w, may = _candidates(task, kinds, geo)
+        geo = geo.take(w)
+        ok = np.all(may[:, a, np.arange(task.nparts)], axis=-1)  # (W', P)
+    else:
+        w, ok = slice(None), np.all(geo.ok[:, a], axis=-1)  # (W, P)
     # Relations read off the pairwise matrices first: they leave few pairs for the float work
     # of ``parallel`` (the relative order of the rest is kept).
     for rel in sorted(task.relations, key=lambda r: r.name == "parallel"):
         if not ok.any():
             break
         ok = geo.relation(rel, a, ok)
-    return ok.any(axis=1)
+    out[w] = ok.any(axis=1)
+    return out
 
 
 def zero_shot_reached(env: str, kinds, pos, quat, held) -> np.ndarray:

@@ -10,6 +10,9 @@ from sim.tasks import (
     ROW_SPACING,
     SHAPES_STRUCTURES,
     TASKS,
+    _assignments,
+    _candidates,
+    _Geometry,
     get_task,
     goal_reached,
     parse_structure,
@@ -358,3 +361,36 @@ def test_batched_goal_checks_equal_one_world_at_a_time(env, name):
              for w in range(60)]
     assert got.tolist() == alone
     assert got.any() and not got.all()
+
+
+def full_search(task, kinds, pos, quat, held):
+    """The goal search without the pre-filter by counts: every assignment, every relation."""
+    geo = _Geometry(kinds, pos, quat, held)
+    a = _assignments(task, tuple(int(k) for k in kinds))
+    ok = np.all(geo.ok[:, a], axis=-1)
+    for rel in task.relations:
+        ok = geo.relation(rel, a, ok)
+    return ok.any(axis=1)
+
+
+@pytest.mark.parametrize("env,name", ALL_TASKS)
+def test_prefilter_keeps_every_goal(env, name):
+    """The count pre-filter only drops worlds that cannot reach the goal: on jittered goal
+    states of every task of the env (some with a block held) it keeps every world the full
+    search accepts and drops some others, and goal_reached (which uses it for the Cubes tasks)
+    answers as the full search does."""
+    task, kinds = get_task(env, name), BLOCK_SETS[env]
+    rng = np.random.default_rng(1)
+    states = [goal_state(t, kinds, yaw=y) for t in tasks_for(env, "train") + tasks_for(
+        env, "zero_shot") for y in (0.0, 0.3)]
+    pos = np.stack([s[0] for s in states for _ in range(8)])
+    quat = np.stack([s[1] for s in states for _ in range(8)])
+    held = np.zeros(pos.shape[:2], dtype=bool)
+    pos += rng.choice([0.0, 0.003, 0.008, 0.02], size=(len(pos), 1, 1)) * rng.standard_normal(
+        pos.shape)
+    held[rng.random(len(pos)) < 0.2, 0] = True
+    full = full_search(task, kinds, pos, quat, held)
+    assert goal_reached(task, kinds, pos, quat, held).tolist() == full.tolist()
+    assert full.any() and not full.all()
+    worlds, _ = _candidates(task, kinds, _Geometry(kinds, pos, quat, held))
+    assert set(np.flatnonzero(full)) <= set(worlds.tolist()) and len(worlds) < len(pos)

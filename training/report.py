@@ -112,8 +112,11 @@ def _ordered(rows: dict[str, Any]) -> list[str]:
 
 
 def _cell(stat: list[float] | None, scale: float = 1.0, digits: int = 2) -> str:
+    """``mean ± interval``; one seed has no interval, so it shows ``mean (n = 1)``."""
     if not stat or stat[2] == 0:
         return "–"
+    if stat[2] == 1:
+        return f"{stat[0] * scale:.{digits}f} (n = 1)"
     return f"{stat[0] * scale:.{digits}f} ± {stat[1] * scale:.{digits}f}"
 
 
@@ -231,8 +234,9 @@ def _details(title: str, rows: dict[str, Any]) -> list[str]:
 def markdown(agg: dict[str, dict[str, Any]]) -> str:
     """The tables of :func:`aggregate` as markdown (see the module docstring)."""
     lines = ["# Offline evaluation (Table 2 layout)", "",
-             "Means ± 95 % confidence intervals (Student t) over seeds; every ensemble member is "
-             "one seed. RMSE: per-coordinate RMSE (the root of the position decoder's mean "
+             "Means ± 95 % confidence intervals (Student t) over seeds (a single seed: "
+             "\"(n = 1)\", no interval); every ensemble member is one seed. RMSE: "
+             "per-coordinate RMSE (the root of the position decoder's mean "
              "squared error over x, y, z; the paper's definition) of block positions predicted "
              "along trajectories (t > 0) in cm; the per-object 3-D Euclidean RMSE (√3 × larger) "
              "is in the details. Hits@1 of action-sequence ranking in %.", ""]

@@ -183,6 +183,9 @@ def test_report_pools_members_of_runs_as_seeds(tmp_path):
     sd = math.sqrt(sum((v - 0.9) ** 2 for v in (0.9, 1.0, 0.8, 0.9)) / 3)
     assert (mean, n) == (pytest.approx(0.9), 4) and ci == pytest.approx(3.182 * sd / 2)
     assert agg["cubes"]["no_rgb"]["train"]["hits_at_1"][1] == 0.0
+    one = markdown(aggregate([{**ms[2], "members": 1, "summary": {"train": {
+        "hits_at_1": [0.5], "rmse_per_coord_traj_cm": [1.5]}}}]))
+    assert "| - No RGB | 1.50 (n = 1) | 50.0 (n = 1) | – | – |" in one  # no interval from 1 seed
     table = markdown(agg)
     assert "| **FWM (ours)** | 2.00 ± " in table  # training RMSE t>0 of four seeds
     assert "| 90.0 ± " in table and "| 3.00 ± 1.84 |" in table  # Hits@1 % ; zero-shot RMSE

@@ -52,7 +52,7 @@ from sim.env import BatchedEnv
 from sim.experts import Policy as ExpertPolicy
 from sim.experts import make_policy
 from sim.observation import FactoredObserver, FactoredState
-from sim.tasks import Task, goal_reached, zero_shot_reached
+from sim.tasks import Task, goal_checks
 
 POLICY_CHUNK = 64
 """Most worlds in one policy group: the unit of work of the policy threads."""
@@ -277,10 +277,8 @@ class EpisodeRunner:
         todo = [g for g in self.groups if worlds[g.worlds].any()]
 
         def check(g: PolicyGroup) -> tuple[np.ndarray, np.ndarray | None]:
-            task, idx = self.tasks[g.task], g.worlds
-            args = (env.kinds, pos[idx], quat[idx], held[idx])
-            return (goal_reached(task, *args),
-                    zero_shot_reached(task.env, *args) if task.split == "train" else None)
+            idx = g.worlds
+            return goal_checks(self.tasks[g.task], env.kinds, pos[idx], quat[idx], held[idx])
 
         with self.timer("policy"):
             for g, (goal, zs) in zip(todo, self._map(check, todo), strict=True):

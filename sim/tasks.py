@@ -69,6 +69,7 @@ from __future__ import annotations
 
 import itertools
 import re
+from collections import Counter
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 
@@ -430,8 +431,7 @@ class _Geometry:
     def take(self, w: np.ndarray) -> _Geometry:
         """The same matrices for the worlds ``w`` only."""
         out = object.__new__(_Geometry)
-        for name in ("xy", "ok", "table", "above", "on", "side"):
-            setattr(out, name, getattr(self, name)[w])
+        out.__dict__.update({k: v[w] for k, v in vars(self).items() if isinstance(v, np.ndarray)})
         return out
 
     @cached_property
@@ -543,24 +543,18 @@ def _part_conditions(task: Task) -> tuple[tuple[str, ...], ...]:
     return tuple(tuple(sorted(n)) for n in need)
 
 
-def _candidates(task: Task, kinds, geo: _Geometry) -> tuple[np.ndarray, np.ndarray]:
-    """The worlds that may reach ``task`` and, for them, (W', K, nparts) which objects may play
-    each part. Parts of one kind and one set of conditions need as many distinct objects that
-    meet them: a count that rules out most worlds before the search over assignments."""
-    unary, conds = geo.unary, _part_conditions(task)
+def _candidates(task: Task, kinds, geo: _Geometry) -> np.ndarray:
+    """The worlds that may reach ``task``: parts of one kind and one set of conditions need as
+    many distinct objects that meet them, a count that rules out most worlds before the search
+    over assignments."""
     kind_of = np.asarray([int(k) for k in kinds])
-    may = np.empty((*geo.ok.shape, task.nparts), dtype=bool)
-    for p, part in enumerate(task.parts):
-        m = geo.ok & (kind_of == int(part.kind))[None]
-        for c in conds[p]:
-            m = m & unary[c]
-        may[..., p] = m
     alive = np.ones(geo.ok.shape[0], dtype=bool)
-    for key in set(zip(task.kinds, conds, strict=True)):
-        group = [p for p in range(task.nparts) if (task.kinds[p], conds[p]) == key]
-        alive &= may[..., group[0]].sum(axis=1) >= len(group)
-    w = np.flatnonzero(alive)
-    return w, may[w]
+    for (kind, conds), n in Counter(zip(task.kinds, _part_conditions(task), strict=True)).items():
+        m = geo.ok & (kind_of == int(kind))[None]
+        for c in conds:
+            m = m & geo.unary[c]
+        alive &= m.sum(axis=1) >= n
+    return np.flatnonzero(alive)
 
 
 def _reached(task: Task, kinds, geo: _Geometry) -> np.ndarray:
@@ -568,12 +562,9 @@ def _reached(task: Task, kinds, geo: _Geometry) -> np.ndarray:
     out = np.zeros(geo.ok.shape[0], dtype=bool)
     if a.shape[0] == 0:
         return out
-    if a.shape[0] >= PREFILTER_MIN_ASSIGNMENTS:
-        w, may = _candidates(task, kinds, geo)
-        geo = geo.take(w)
-        ok = np.all(may[:, a, np.arange(task.nparts)], axis=-1)  # (W', P)
-    else:
-        w, ok = slice(None), np.all(geo.ok[:, a], axis=-1)  # (W, P)
+    w = _candidates(task, kinds, geo) if a.shape[0] >= PREFILTER_MIN_ASSIGNMENTS else slice(None)
+    geo = geo.take(w)
+    ok = np.all(geo.ok[:, a], axis=-1)  # (W', P)
     # Relations read off the pairwise matrices first: they leave few pairs for the float work
     # of ``parallel`` (the relative order of the rest is kept).
     for rel in sorted(task.relations, key=lambda r: r.name == "parallel"):
@@ -586,11 +577,22 @@ def _reached(task: Task, kinds, geo: _Geometry) -> np.ndarray:
 
 def zero_shot_reached(env: str, kinds, pos, quat, held) -> np.ndarray:
     """(W,) bool: the state solves any zero-shot task of ``env``."""
-    geo = _Geometry(kinds, pos, quat, held)
+    return _zero_shot(env, kinds, _Geometry(kinds, pos, quat, held))
+
+
+def _zero_shot(env: str, kinds, geo: _Geometry) -> np.ndarray:
     out = np.zeros(geo.ok.shape[0], dtype=bool)
     for task in tasks_for(env, "zero_shot"):
         out |= _reached(task, kinds, geo)
     return out
+
+
+def goal_checks(task: Task, kinds, pos, quat, held) -> tuple[np.ndarray, np.ndarray | None]:
+    """(W,) bools after a step of an episode of ``task``: its goal reached, and (for a training
+    task) any zero-shot goal reached, else None; both from one set of pairwise relations."""
+    geo = _Geometry(kinds, pos, quat, held)
+    return (_reached(task, kinds, geo),
+            _zero_shot(task.env, kinds, geo) if task.split == "train" else None)
 
 
 def default_kinds(env: str) -> tuple[BlockType, ...]:

@@ -14,6 +14,7 @@ from sim.tasks import (
     _candidates,
     _Geometry,
     get_task,
+    goal_checks,
     goal_reached,
     parse_structure,
     shape_interactions,
@@ -392,5 +393,22 @@ def test_prefilter_keeps_every_goal(env, name):
     full = full_search(task, kinds, pos, quat, held)
     assert goal_reached(task, kinds, pos, quat, held).tolist() == full.tolist()
     assert full.any() and not full.all()
-    worlds, _ = _candidates(task, kinds, _Geometry(kinds, pos, quat, held))
+    worlds = _candidates(task, kinds, _Geometry(kinds, pos, quat, held))
     assert set(np.flatnonzero(full)) <= set(worlds.tolist()) and len(worlds) < len(pos)
+
+
+@pytest.mark.parametrize("env", sorted(TASKS))
+def test_goal_checks_share_one_geometry_with_the_same_answers(env):
+    """The runner's one call per step equals goal_reached and zero_shot_reached apart, and a
+    zero-shot task gets no zero-shot check."""
+    kinds = BLOCK_SETS[env]
+    states = [goal_state(t, kinds) for t in tasks_for(env, "train") + tasks_for(env, "zero_shot")]
+    pos, quat, held = (np.stack([s[i] for s in states]) for i in range(3))
+    for task in tasks_for(env, "train") + tasks_for(env, "zero_shot"):
+        goal, zs = goal_checks(task, kinds, pos, quat, held)
+        assert goal.tolist() == goal_reached(task, kinds, pos, quat, held).tolist()
+        if task.split == "train":
+            assert zs.tolist() == zero_shot_reached(env, kinds, pos, quat, held).tolist()
+            assert zs.any() and not zs.all()
+        else:
+            assert zs is None

@@ -17,6 +17,9 @@
 #   warm          the same in a new process, in the cache the last `cold` or `aot` filled (warm
 #                 start-up); e.g. COLLECT_WORLDS="10240 20480 32768" TAG=wide for fuller waves
 #                 (TAG names the JSON: collect_warm_wide.json)
+#   physics       sim_throughput.py, $PHYSICS_ENVS (default cubes shapes) at 4,096 and 8,192
+#                 worlds, plain MuJoCo (all CPU threads) beside it at 4,096, in the last stage's
+#                 kernel cache if any
 #   pipeline-bg   fwm pipeline --preset cubes-paper (+ $OVERRIDES) in the background
 #   wait-collect  wait until the pipeline's collect step has finished
 #   experts-bg    optimal expert, 21 tasks x $EPISODES episodes, on MJWarp (solver_sweep.py), in
@@ -88,6 +91,13 @@ for stage in "$@"; do
         python benchmarks/collect_throughput.py --device $DEV --worlds ${COLLECT_WORLDS:-8192} \
           --transitions ${COLLECT_TRANSITIONS:-204800} --out "$OUT/collect_${stage}${TAG:+_$TAG}.json" ) 2>&1 \
         | tr '\r' '\n' | grep -v '^Module \|it/s\]$' | tee -a "$OUT/session.log" ;;
+    physics)  # issue 10: world-steps/s per env, side by side with plain MuJoCo
+      for e in ${PHYSICS_ENVS:-cubes shapes}; do
+        ( [ -s $Q/cache ] && export WARP_CACHE_PATH=$(cat $Q/cache)
+          python benchmarks/sim_throughput.py --device $DEV --env $e --nworld 4096 8192 \
+            --primitives 2 --columns mjwarp mujoco --mujoco-max-nworld 4096 \
+            --out "$OUT/sim_throughput_$e.json" ) 2>&1 | grep -v '^Module ' | tee -a "$OUT/session.log"
+      done ;;
     pipeline-bg)
       bg pipeline "python -m fwm pipeline --preset cubes-paper --device $DEV --out $Q/run \
         $OVERRIDES" ;;

@@ -1,7 +1,8 @@
 """Simulation throughput: world-steps/s and primitives/s against nworld, per physics backend.
 
-For each nworld, the same scene (Cubes, six blocks on the table, the arm executing real pick
-primitives at a block) runs in three columns, in the same run:
+For each nworld, the same scene (``--env``: Cubes, six blocks on the table, or Shapes, eight
+blocks of three kinds; the arm executing real pick primitives at a block) runs in three columns,
+in the same run:
 
 * ``mjwarp``: ``BatchedEnv(backend="warp")`` on the chosen device (MJWarp);
 * ``mujoco_backend``: ``BatchedEnv(backend="mujoco")``, plain MuJoCo ``mj_step`` per world on a
@@ -14,6 +15,7 @@ primitives at a block) runs in three columns, in the same run:
 Prints a table and writes JSON (after every measurement, so a crash keeps what was measured).
 
     python benchmarks/sim_throughput.py --device cuda --nworld 1024 2048 4096 8192 --out r.json
+    python benchmarks/sim_throughput.py --device cuda --env shapes --nworld 4096 8192 --out s.json
     python benchmarks/sim_throughput.py --device cpu --nworld 1 4 16 64 --out r.json
 """
 
@@ -57,9 +59,9 @@ def bench_env(config: EnvConfig, primitives: int) -> dict:
     return out
 
 
-def bench_rollout(nworld: int, primitives: int, threads: int) -> dict:
+def bench_rollout(env_name: str, nworld: int, primitives: int, threads: int) -> dict:
     """The same scene and control sequence in bare ``mujoco.rollout`` on ``threads`` threads."""
-    env = BatchedEnv(EnvConfig(env="cubes", nworld=1, device="cpu", seed=0, backend="mujoco"))
+    env = BatchedEnv(EnvConfig(env=env_name, nworld=1, device="cpu", seed=0, backend="mujoco"))
     pos, _ = env.object_poses()
     qpos0 = env.world_qpos()[0]
     env.start_recording()
@@ -97,6 +99,7 @@ def _line(label: str, n: int, r: dict) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu", help="device of the MJWarp column")
+    parser.add_argument("--env", default="cubes", choices=["cubes", "shapes"])
     parser.add_argument("--nworld", type=int, nargs="+", default=[1, 4, 16])
     parser.add_argument("--primitives", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None,
@@ -109,14 +112,15 @@ def main() -> None:
     args = parser.parse_args()
     wp.config.log_level = wp.LOG_WARNING
     threads = args.threads or default_threads()
-    info = dict(device=args.device, gpu=wp.get_device(args.device).name,
+    info = dict(env=args.env, device=args.device, gpu=wp.get_device(args.device).name,
                 cpu=platform.processor() or platform.machine(), cpu_threads=os.cpu_count(),
                 load_average=os.getloadavg(), rows=[])
     for n in args.nworld:
         row: dict = {}
         info["rows"].append(row)
         if "mjwarp" in args.columns:
-            row["mjwarp"] = bench_env(EnvConfig(nworld=n, device=args.device, backend="warp"),
+            row["mjwarp"] = bench_env(EnvConfig(env=args.env, nworld=n, device=args.device,
+                                                backend="warp"),
                                       args.primitives)
             print(_line(f"MJWarp({args.device})", n, row["mjwarp"]), flush=True)
             _write(args.out, info)
@@ -124,11 +128,12 @@ def main() -> None:
             continue
         if "mujoco_backend" in args.columns:
             row["mujoco_backend"] = bench_env(
-                EnvConfig(nworld=n, device="cpu", backend="mujoco", threads=threads),
+                EnvConfig(env=args.env, nworld=n, device="cpu", backend="mujoco",
+                          threads=threads),
                 args.primitives)
             print(_line(f"mujoco backend (x{threads})", n, row["mujoco_backend"]), flush=True)
         if "mujoco" in args.columns:
-            row["mujoco"] = bench_rollout(n, args.primitives, threads)
+            row["mujoco"] = bench_rollout(args.env, n, args.primitives, threads)
             print(_line(f"MuJoCo rollout (x{threads})", n, row["mujoco"]), flush=True)
         if "mjwarp" in row and len(row) > 1:
             base = row.get("mujoco_backend", row.get("mujoco"))

@@ -159,6 +159,10 @@ def main(argv: list[str] | None = None) -> int:
         "vectorised_hours": work / ref["vectorised_samples_per_s"] / 3600,
         "sequential_hours": work / ref["sequential_samples_per_s"] / 3600,
     }
+    best = max((k for k in ref if k.startswith("vectorised_") and k.endswith("samples_per_s")
+                and k != "vectorised_samples_per_s"), key=lambda k: ref[k])
+    extrapolation["fastest"] = best.removeprefix("vectorised_").removesuffix("_samples_per_s")
+    extrapolation["fastest_hours"] = work / ref[best] / 3600
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor()
     result = {"device": str(device), "device_name": name, "torch": torch.__version__,
               "threads": torch.get_num_threads(), "batch_size": args.batch_size,
@@ -173,7 +177,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['sequential_samples_per_s']:>14,.0f} {r['speedup']:>7.2f}x")
     print(f"{extrapolation['workload']} (from M={ref['members']}): vectorised "
           f"{extrapolation['vectorised_hours']:,.1f} h, sequential "
-          f"{extrapolation['sequential_hours']:,.1f} h on this device")
+          f"{extrapolation['sequential_hours']:,.1f} h on this device; "
+          f"{extrapolation['fastest']} {extrapolation['fastest_hours']:,.2f} h")
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=2))
     return 0

@@ -71,13 +71,15 @@ def _uniform(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 def _covered(pos: np.ndarray, he: np.ndarray, held: np.ndarray) -> np.ndarray:
-    """(N,) bool for one world: some other, non-held object rests on the object."""
-    d = pos[:, None, :] - pos[None, :, :]  # m - n
-    gap = (pos[:, None, 2] - he[:, None, 2]) - (pos[None, :, 2] + he[None, :, 2])
-    overlap = np.all(np.abs(d[..., :2]) < he[:, None, :2] + he[None, :, :2], axis=-1)
-    on = overlap & (np.abs(gap) <= CONTACT_GAP) & (d[..., 2] > 0) & ~held[:, None]
-    np.fill_diagonal(on, False)
-    return on.any(axis=0)
+    """(..., N) bool: some other, non-held object of the same world rests on the object
+    (``pos``, ``he`` (..., N, 3), ``held`` (..., N): one world or a batch of them)."""
+    d = pos[..., :, None, :] - pos[..., None, :, :]  # m - n
+    bottom, top = pos[..., 2] - he[..., 2], pos[..., 2] + he[..., 2]
+    gap = bottom[..., :, None] - top[..., None, :]
+    overlap = np.all(np.abs(d[..., :2]) < he[..., :, None, :2] + he[..., None, :, :2], axis=-1)
+    on = overlap & (np.abs(gap) <= CONTACT_GAP) & (d[..., 2] > 0) & ~held[..., :, None]
+    on &= ~np.eye(pos.shape[-2], dtype=bool)
+    return on.any(axis=-2)
 
 
 def _near(t, o, tol):
@@ -505,21 +507,17 @@ class CubesDataPolicy:
         he = world_half_extents(self.kinds, quat)
         structured = self.rng.random(self.nworld) < self.p_structured
         out = _uniform(self.rng, self.nworld)
-        self.last_mode[:] = self.MODE_RANDOM
-        self.last_target[:] = -1
-        for w in np.flatnonzero(structured):
-            if held[w].any():
-                cand = np.flatnonzero(~held[w])
-                mode = self.MODE_PLACE
-            else:
-                cand = np.flatnonzero(~_covered(pos[w], he[w], held[w]))
-                mode = self.MODE_PICK
-            if cand.size == 0:
-                continue
-            n = int(self.rng.choice(cand))
-            out[w] = pos[w, n, :2]
-            self.last_mode[w] = mode
-            self.last_target[w] = n
+        holding = held.any(axis=1)
+        # candidates: any object not held (a place), else any uncovered one (a pick)
+        cand = np.where(holding[:, None], ~held, ~_covered(pos, he, held))
+        count = cand.sum(axis=1)
+        k = np.minimum((self.rng.random(self.nworld) * count).astype(np.int64), count - 1)
+        n = np.argmax(np.cumsum(cand, axis=1) > k[:, None], axis=1)  # the k-th candidate
+        ok = structured & (count > 0)
+        out[ok] = pos[ok, n[ok], :2]
+        self.last_mode[:] = np.where(ok, np.where(holding, self.MODE_PLACE, self.MODE_PICK),
+                                     self.MODE_RANDOM)
+        self.last_target[:] = np.where(ok, n, -1)
         out = out + self.rng.normal(0.0, self.noise_std, size=out.shape)
         return np.clip(out, WORKSPACE_LO, WORKSPACE_HI)
 

@@ -11,6 +11,7 @@ from sim.experts import (
     OptimalExpert,
     RandomPolicy,
     ShapesDataPolicy,
+    _covered,
     make_policy,
 )
 from sim.tasks import TASKS, get_task, goal_reached, half_sizes
@@ -181,6 +182,36 @@ def test_cubes_data_policy_actions():
         sim.step(a0)
     frac = np.mean(np.concatenate(modes) != CubesDataPolicy.MODE_RANDOM)
     assert 0.6 < frac < 0.8
+
+
+def test_cubes_data_policy_draws_uniformly_among_its_candidates():
+    """One stacked world (cube 1 on cube 0, so 0 is covered) and one holding cube 2, repeated:
+    picks draw uniformly among the 5 uncovered cubes, places among the 5 cubes not held, and
+    the batched cover check equals the one-world check in every world."""
+    kinds = BLOCK_SETS["cubes"]
+    pos = random_placement(kinds, 2, np.random.default_rng(3))
+    pos[0, 1] = pos[0, 0] + [0.0, 0.0, 2 * half_sizes(kinds)[0, 2]]
+    held = np.zeros((2, len(kinds)), bool)
+    held[1, 2] = True
+    pos[1, 2, 2] = HELD_Z
+    nworld = 6000
+    pos, held = np.repeat(pos, nworld // 2, axis=0), np.repeat(held, nworld // 2, axis=0)
+    quat = np.zeros((*pos.shape[:2], 4))
+    quat[..., 0] = 1.0
+    he = np.broadcast_to(half_sizes(kinds), pos.shape)
+    one_by_one = [_covered(p, h, c) for p, h, c in zip(pos, he, held, strict=True)]
+    np.testing.assert_array_equal(_covered(pos, he, held), one_by_one)
+    policy = CubesDataPolicy(get_task("cubes", "stack4"), kinds, nworld,
+                             np.random.default_rng(0), p_structured=1.0, noise_std=0.0)
+    policy.act(pos, quat, held)
+    pick, place = policy.last_target[: nworld // 2], policy.last_target[nworld // 2:]
+    assert (policy.last_mode[: nworld // 2] == CubesDataPolicy.MODE_PICK).all()
+    assert (policy.last_mode[nworld // 2:] == CubesDataPolicy.MODE_PLACE).all()
+    for targets, never in ((pick, 0), (place, 2)):
+        counts = np.bincount(targets, minlength=len(kinds))
+        assert counts[never] == 0
+        others = np.delete(counts, never)
+        assert np.all(np.abs(others / others.sum() - 0.2) < 0.03), counts
 
 
 def _rollout(name, env, taskname, seed, steps=12, nworld=6):

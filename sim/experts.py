@@ -511,13 +511,15 @@ class CubesDataPolicy:
         # candidates: any object not held (a place), else any uncovered one (a pick)
         cand = np.where(holding[:, None], ~held, ~_covered(pos, he, held))
         count = cand.sum(axis=1)
-        k = np.minimum((self.rng.random(self.nworld) * count).astype(np.int64), count - 1)
-        n = np.argmax(np.cumsum(cand, axis=1) > k[:, None], axis=1)  # the k-th candidate
         ok = structured & (count > 0)
-        out[ok] = pos[ok, n[ok], :2]
+        # one draw per acting world, in world order: the same stream as a per-world choice
+        k = self.rng.integers(0, count[ok])
+        n = np.argmax(np.cumsum(cand[ok], axis=1) > k[:, None], axis=1)  # the k-th candidate
+        out[ok] = pos[ok, n, :2]
         self.last_mode[:] = np.where(ok, np.where(holding, self.MODE_PLACE, self.MODE_PICK),
                                      self.MODE_RANDOM)
-        self.last_target[:] = np.where(ok, n, -1)
+        self.last_target[:] = -1
+        self.last_target[ok] = n
         out = out + self.rng.normal(0.0, self.noise_std, size=out.shape)
         return np.clip(out, WORKSPACE_LO, WORKSPACE_HI)
 

@@ -31,6 +31,7 @@ import pstats
 import tempfile
 import time
 from dataclasses import asdict
+from itertools import product
 from pathlib import Path
 
 import numpy as np
@@ -100,14 +101,15 @@ def measure(cfg: CollectConfig, warmup_steps: int, profile: str | None = None) -
 def table(rows: list[dict]) -> str:
     """The rows as a Markdown table."""
     stages = (*STAGES, "other")
-    head = ("| worlds | workers | transitions | wall s | transitions/s | camera frames/s | "
-            "B/transition | kept % | " + " | ".join(f"{s} %" for s in stages)
+    head = ("| worlds | workers | policy threads | transitions | wall s | transitions/s | "
+            "camera frames/s | B/transition | kept % | " + " | ".join(f"{s} %" for s in stages)
             + " | bottleneck | GPU MiB |")
-    lines = [head, "| " + " | ".join(["---:"] * (8 + len(stages)) + ["---", "---:"]) + " |"]
+    lines = [head, "| " + " | ".join(["---:"] * (9 + len(stages)) + ["---", "---:"]) + " |"]
     for r in rows:
         share = [f"{100 * r['stage_share'].get(s, 0.0):.0f}" for s in stages]
         mem = f"{r['gpu_memory']['total_mib']:.0f}" if r["gpu_memory"] else "-"
-        lines.append(f"| {r['worlds']} | {r['workers']} | {r['transitions']} | "
+        threads = r.get("config", {}).get("policy_threads") or "default"
+        lines.append(f"| {r['worlds']} | {r['workers']} | {threads} | {r['transitions']} | "
                      f"{r['wall_s']:.1f} | {r['transitions_per_s']:.2f} | "
                      f"{r['camera_frames_per_s']:.1f} | {r['bytes_per_transition']:.0f} | "
                      f"{100 * r['kept_share']:.0f} | " + " | ".join(share)
@@ -126,6 +128,9 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=1, help="collection workers (> 1: Ray)")
     p.add_argument("--transitions", type=int, default=200)
     p.add_argument("--shard-transitions", type=int, help="default: automatic (see fwm collect)")
+    p.add_argument("--policy-threads", type=int, nargs="+", default=[None],
+                   help="CollectConfig.policy_threads (default: its default); several values: "
+                   "one row each, in this order, in one process (later rows start warm)")
     p.add_argument("--warmup-steps", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--keep", help="write the datasets under this directory (default: scratch)")
@@ -140,13 +145,13 @@ def main() -> None:
                 gpu=torch.cuda.get_device_name(torch.device(args.device))
                 if args.device.startswith("cuda") else None,
                 torch=torch.__version__, warp=wp.config.version)
-    for worlds in args.worlds:
+    for worlds, policy_threads in product(args.worlds, args.policy_threads):
         cfg = validate(CollectConfig(
             env=args.env, split=args.split, policy=args.policy, transitions=args.transitions,
             shard_size=args.shard_transitions, worlds=worlds, workers=args.workers,
-            seed=args.seed,
+            seed=args.seed, policy_threads=policy_threads,
             device=args.device, out=str(root / f"worlds-{worlds}"), overwrite=True))
-        prof = f"{args.profile}-{worlds}.prof" if args.profile else None
+        prof = f"{args.profile}-{worlds}-{policy_threads}.prof" if args.profile else None
         rows.append(dict(measure(cfg, args.warmup_steps, prof), config=asdict(cfg)))
         Path(args.out).write_text(json.dumps(dict(meta=meta, rows=rows), indent=2))
         print(table(rows[-1:]).split("\n", 2)[-1], flush=True)

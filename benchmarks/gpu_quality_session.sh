@@ -16,7 +16,8 @@
 #                 of a cold start
 #   warm          the same in a new process, in the cache the last `cold` or `aot` filled (warm
 #                 start-up); e.g. COLLECT_WORLDS="10240 20480 32768" TAG=wide for fuller waves
-#                 (TAG names the JSON: collect_warm_wide.json)
+#                 (TAG names the JSON: collect_warm_wide.json); POLICY_THREADS="16 1": one row
+#                 per policy thread count (collect_throughput.py --policy-threads)
 #   physics       sim_throughput.py, $PHYSICS_ENVS (default cubes shapes) at 4,096 and 8,192
 #                 worlds, plain MuJoCo (all CPU threads) beside it at 4,096, in the last stage's
 #                 kernel cache if any
@@ -89,7 +90,8 @@ for stage in "$@"; do
       log "kernel cache $(cat $Q/cache): $(find $(cat $Q/cache) -name '*.meta' | wc -l) modules"
       ( export WARP_CACHE_PATH=$(cat $Q/cache)
         python benchmarks/collect_throughput.py --device $DEV --worlds ${COLLECT_WORLDS:-8192} \
-          --transitions ${COLLECT_TRANSITIONS:-204800} --out "$OUT/collect_${stage}${TAG:+_$TAG}.json" ) 2>&1 \
+          --transitions ${COLLECT_TRANSITIONS:-204800} \
+          ${POLICY_THREADS:+--policy-threads $POLICY_THREADS} --out "$OUT/collect_${stage}${TAG:+_$TAG}.json" ) 2>&1 \
         | tr '\r' '\n' | grep -v '^Module \|it/s\]$' | tee -a "$OUT/session.log" ;;
     physics)  # issue 10: world-steps/s per env, side by side with plain MuJoCo
       for e in ${PHYSICS_ENVS:-cubes shapes}; do

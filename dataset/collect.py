@@ -101,16 +101,19 @@ def _collect_shard(job: ShardJob, spec: WorkerSpec) -> dict:
     cfg = CollectConfig(**{f.name: job.config[f.name] for f in fields(CollectConfig)})
     threads = cfg.threads or max(1, int(spec.num_cpus))
     env, observer = simulator(cfg, job.device or spec.device, threads)
+    policy_threads = cfg.policy_threads or threads
     env_seed, policy_seed, noise_seed = shard_seeds(cfg.seed, job.index, 3)
     env.rng = np.random.default_rng(env_seed)
     timer = StageTimer(env.device)
     start = time.perf_counter()
     if cfg.kind == "ranking":
-        runner = shard_runner(cfg, job, env, observer, timer, "optimal", policy_seed, threads)
+        runner = shard_runner(cfg, job, env, observer, timer, "optimal", policy_seed,
+                              policy_threads)
         arrays, stats = ranking_shard(cfg, job, runner, noise_seed)
         count = len(arrays["eps"])
     else:
-        runner = shard_runner(cfg, job, env, observer, timer, cfg.policy, policy_seed, threads)
+        runner = shard_runner(cfg, job, env, observer, timer, cfg.policy, policy_seed,
+                              policy_threads)
         arrays, stats = transition_shard(cfg, job, runner)
         count = int(len(arrays["done"]) - arrays["done"].sum()) if cfg.unit == "transitions" \
             else int(arrays["done"].sum())

@@ -101,8 +101,8 @@ RGB_CHANNELS = (0, 1, 2, 7, 8, 9)
 META_KEYS = ("kind", "env", "split", "tasks", "nobj", "image_size", "crop_size", "obs",
              "config")
 """Keys every writer ``meta`` must have (it may have more; all are stored in the manifest)."""
-RESUME_FREE_CONFIG_KEYS = ("workers", "address", "gpu_per_worker", "threads", "resume",
-                           "overwrite")
+RESUME_FREE_CONFIG_KEYS = ("workers", "address", "gpu_per_worker", "threads", "policy_threads",
+                           "resume", "overwrite")
 """Config entries that may differ between a run and the run it resumes: they say how a
 collection runs, not what it writes (the manifest keeps the first run's)."""
 

@@ -66,6 +66,9 @@ class CollectConfig:
     gpu_per_worker: float | None = option(None, help="GPU fraction per Ray worker")
     threads: int | None = option(None, help="policy and physics threads per worker (default: "
                                  "its CPUs)")
+    policy_threads: int | None = option(None, help="threads of the policy groups' actions and "
+                                        "goal checks (default: --threads); numpy policies "
+                                        "hold the GIL, so more threads can be slower")
     colors: str = option("single", help="block colours", choices=("single", "distinct"))
     preview_frames: int = option(4, help="full side-camera images kept for the first frames "
                                  "of each transitions shard")
@@ -130,8 +133,9 @@ def validate(cfg: CollectConfig) -> CollectConfig:
     check_min("shard size", cfg.shard_size, 1)
     require(bool(cfg.eps) and all(e > 0 for e in cfg.eps),
             f"eps must be positive perturbation bounds, got {list(cfg.eps)}")
-    if cfg.threads is not None:
-        check_min("threads", cfg.threads, 1)
+    for name in ("threads", "policy_threads"):
+        if getattr(cfg, name) is not None:
+            check_min(name.replace("_", " "), getattr(cfg, name), 1)
     check_min("max_resample", cfg.max_resample, 0)
     check_min("preview_frames", cfg.preview_frames, 0)
     require(not (cfg.resume and cfg.overwrite), "resume and overwrite exclude each other")

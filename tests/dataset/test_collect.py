@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -39,6 +40,7 @@ def test_shards_have_fixed_sizes_and_seeds():
     (dict(transitions=0), ">= 1"),
     (dict(kind="ranking", examples=2, eps=(0.0,)), "eps"),
     (dict(kind="ranking", examples=2, candidates=1), "candidates"),
+    (dict(transitions=5, policy_threads=0), "policy threads must be >= 1"),
 ])
 def test_bad_configs_are_named(kwargs, needle):
     with pytest.raises(ConfigError, match=needle):
@@ -93,6 +95,32 @@ def test_a_budget_covering_every_worlds_episode_cuts_the_running_ones(tmp_path):
     assert lengths[2:] == [2, 1]
     assert stats["primitives"] == 2 * 12 and stats["discarded_transitions"] == 1
     assert stats["truncated_episodes"] == 2 and stats["episodes_attempted"] == 2
+
+
+def test_policy_threads_reach_the_runner_and_leave_the_data_unchanged(tmp_path, monkeypatch):
+    """Four Shapes worlds (four tasks: four policy groups) with 1 and 2 policy threads: the
+    runner gets the policy threads, not the physics threads, and the shards are identical."""
+    import dataset.collect
+
+    seen = []
+
+    def spy(*args):
+        seen.append(args[-1])
+        return shard_runner(*args)
+
+    shard_runner = dataset.collect.shard_runner
+    monkeypatch.setattr(dataset.collect, "shard_runner", spy)
+    arrays = []
+    for n in (1, 2):
+        out = tmp_path / f"p{n}"
+        run_collection(CollectConfig(env="shapes", transitions=8, worlds=4, threads=1,
+                                     policy_threads=n, preview_frames=0, out=str(out)),
+                       progress=False)
+        ds = open_dataset(out)
+        arrays.append(ds.read_shard(0, ("positions", "action", "in_hand")))
+    assert seen == [1, 2]
+    for key in arrays[0]:  # NaN actions (episode ends) compare equal here
+        np.testing.assert_array_equal(arrays[0][key], arrays[1][key], err_msg=key)
 
 
 def test_evaluation_set_keeps_goal_reaching_episodes(tmp_path):

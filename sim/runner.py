@@ -3,8 +3,9 @@
 :class:`EpisodeRunner` drives a :class:`sim.env.BatchedEnv`. Every world has a task; worlds of
 one task are cut into *policy groups* of at most :data:`POLICY_CHUNK` worlds (see
 :func:`policy_groups`), each with its own policy (and its own random stream). Every step the
-groups' policies act and their goals are checked on a thread pool; the groups depend only on
-the worlds' tasks, never on the thread count, so neither do the results.
+groups' policies act on a thread pool, and the goals are checked once per task over all of its
+worlds; the groups depend only on the worlds' tasks, never on the thread count, so neither do
+the results.
 
 An episode ends when its world reaches the task's goal, after the task's action limit, or when
 the world becomes unstable (``fixed_length=True``: only at the action limit, for replaying
@@ -270,21 +271,26 @@ class EpisodeRunner:
 
     def _check_goals(self, worlds: np.ndarray) -> None:
         """Update ``goal`` and ``zero_shot`` for the current state (groups with a world in
-        ``worlds``)."""
+        ``worlds``): one check per task over all those groups' worlds (each world's answer
+        is its own, so merging the groups changes none and saves the per-call overhead)."""
         env = self.env
         pos, quat = env.object_poses()
         held = env.held
-        todo = [g for g in self.groups if worlds[g.worlds].any()]
+        todo: dict[int, list[np.ndarray]] = {}
+        for g in self.groups:
+            if worlds[g.worlds].any():
+                todo.setdefault(g.task, []).append(g.worlds)
+        parts = [(t, np.concatenate(w)) for t, w in todo.items()]
 
-        def check(g: PolicyGroup) -> tuple[np.ndarray, np.ndarray | None]:
-            idx = g.worlds
-            return goal_checks(self.tasks[g.task], env.kinds, pos[idx], quat[idx], held[idx])
+        def check(part: tuple[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray | None]:
+            t, idx = part
+            return goal_checks(self.tasks[t], env.kinds, pos[idx], quat[idx], held[idx])
 
         with self.timer("policy"):
-            for g, (goal, zs) in zip(todo, self._map(check, todo), strict=True):
-                self.goal[g.worlds] = goal
+            for (_, idx), (goal, zs) in zip(parts, self._map(check, parts), strict=True):
+                self.goal[idx] = goal
                 if zs is not None:
-                    self.zero_shot[g.worlds] |= zs
+                    self.zero_shot[idx] |= zs
 
     def act(self) -> np.ndarray:
         """(nworld, 2): every group's policy acting on its :class:`WorldView`."""

@@ -18,7 +18,7 @@ from sim.runner import (
     expert_policies,
     policy_groups,
 )
-from sim.tasks import get_task
+from sim.tasks import get_task, goal_checks
 
 STACK4 = get_task("cubes", "stack4")
 
@@ -117,6 +117,26 @@ def test_thread_count_does_not_change_actions():
     one, two = _actions(1), _actions(2)
     np.testing.assert_array_equal(one, two)
     assert not np.array_equal(one[1], one[2])  # the data policy's draws do differ
+
+
+def test_goal_checks_merged_over_a_tasks_groups_answer_per_world():
+    """Four stack4 worlds in four one-world groups (one check call covers them), towers
+    placed in worlds 0 and 2: the runner's goal flags are those of each world alone."""
+    env = BatchedEnv(EnvConfig(nworld=4, seed=7))
+    groups = policy_groups(np.zeros(4, np.int64), 1, chunk=1)
+    runner = EpisodeRunner(env, [STACK4], [_Recorder([0.5, 0.0]) for _ in groups], groups=groups)
+    pos, quat = env.object_poses()
+    qpos = np.concatenate([pos, quat], axis=-1)
+    for w in (0, 2):  # cubes 0-3 stacked at cube 4's old place (clear of the others)
+        qpos[w, :4, :2] = pos[w, 4, :2]
+        qpos[w, :4, 2] = pos[w, 0, 2] + 0.03 * np.arange(4)
+        qpos[w, :4, 3:] = [1.0, 0.0, 0.0, 0.0]
+        qpos[w, 4, :2] = pos[w, 4, :2] + [0.0, 0.12 if pos[w, 4, 1] < 0 else -0.12]
+    runner.reset(block_qpos=qpos)
+    pos, quat = env.object_poses()
+    alone = [goal_checks(STACK4, env.kinds, pos[w:w + 1], quat[w:w + 1], env.held[w:w + 1])[0][0]
+             for w in range(4)]
+    assert runner.goal.tolist() == alone == [True, False, True, False]
 
 
 def test_policies_can_see_the_factored_observation_of_their_worlds():

@@ -108,7 +108,7 @@ def table(rows: list[dict]) -> str:
     for r in rows:
         share = [f"{100 * r['stage_share'].get(s, 0.0):.0f}" for s in stages]
         mem = f"{r['gpu_memory']['total_mib']:.0f}" if r["gpu_memory"] else "-"
-        threads = r.get("config", {}).get("policy_threads") or "default"
+        threads = r["config"]["policy_threads"] or "default"
         lines.append(f"| {r['worlds']} | {r['workers']} | {threads} | {r['transitions']} | "
                      f"{r['wall_s']:.1f} | {r['transitions_per_s']:.2f} | "
                      f"{r['camera_frames_per_s']:.1f} | {r['bytes_per_transition']:.0f} | "

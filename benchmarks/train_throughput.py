@@ -147,6 +147,7 @@ def main(argv: list[str] | None = None) -> int:
                      "vectorised_s": vec, "sequential_s": seq,
                      "vectorised_samples_per_s": samples / vec,
                      "sequential_samples_per_s": samples / seq, "speedup": seq / vec,
+                     "fastest": min(vec_by, key=vec_by.get),
                      **{f"vectorised_{p}_samples_per_s": samples / t for p, t in vec_by.items()}})
         print(f"  M={m}: vectorised " + ", ".join(f"{p} {samples / t:,.0f}/s"
                                                   for p, t in vec_by.items())
@@ -159,10 +160,9 @@ def main(argv: list[str] | None = None) -> int:
         "vectorised_hours": work / ref["vectorised_samples_per_s"] / 3600,
         "sequential_hours": work / ref["sequential_samples_per_s"] / 3600,
     }
-    best = max((k for k in ref if k.startswith("vectorised_") and k.endswith("samples_per_s")
-                and k != "vectorised_samples_per_s"), key=lambda k: ref[k])
-    extrapolation["fastest"] = best.removeprefix("vectorised_").removesuffix("_samples_per_s")
-    extrapolation["fastest_hours"] = work / ref[best] / 3600
+    extrapolation["fastest"] = ref["fastest"]
+    extrapolation["fastest_hours"] = (work / ref[f"vectorised_{ref['fastest']}_samples_per_s"]
+                                      / 3600)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor()
     result = {"device": str(device), "device_name": name, "torch": torch.__version__,
               "threads": torch.get_num_threads(), "batch_size": args.batch_size,

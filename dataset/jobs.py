@@ -64,8 +64,9 @@ class CollectConfig:
     address: str | None = option(None, help="Ray cluster to join (default: RAY_ADDRESS, else "
                                  "an embedded Ray when --workers > 1)")
     gpu_per_worker: float | None = option(None, help="GPU fraction per Ray worker")
-    threads: int | None = option(None, help="policy and physics threads per worker (default: "
-                                 "its CPUs)")
+    threads: int | None = option(None, help="physics threads (mujoco backend) and, unless "
+                                 "--policy-threads, policy threads per worker (default: its "
+                                 "CPUs)")
     policy_threads: int | None = option(None, help="threads of the policy groups' actions and "
                                         "goal checks (default: --threads); numpy policies "
                                         "hold the GIL, so more threads can be slower")

@@ -1,11 +1,12 @@
 """Solver-settings sweep (issue 10): speed against the physical acceptance criteria.
 
-For every variant of ``--variants`` (a :class:`sim.scene.SolverConfig` and a
-:class:`sim.env.Schedule` of steps per primitive phase: named below, or
+For every variant of ``--variants`` (a :class:`sim.scene.SolverConfig`, a
+:class:`sim.env.Schedule` of steps per primitive phase and the physics step: named below, or
 ``name=cone,impratio,iterations,ls_iterations,noslip``), in one run on one device and physics
 backend (``--backend``: MJWarp, or plain MuJoCo on the CPU's threads):
 
-- **speed**: world-steps/s of real pick primitives at each ``--nworld`` (median of
+- **speed**: world-steps/s and primitives/s (the figure that compares steps of different
+  lengths) of real pick primitives at each ``--nworld`` (median of
   ``--primitives`` after a warm-up primitive: ``sim_throughput.bench_env``);
 - **carry slip**: ``--slip-worlds`` worlds each pick a block and place it 12 cm away; the
   held block's position in the tool frame is compared between the end of the pick (lifted)
@@ -37,11 +38,21 @@ from sim_throughput import bench_env  # this folder's script, on sys.path when r
 from sim.blocks import WORKSPACE_CENTER
 from sim.env import BatchedEnv, EnvConfig, Schedule
 from sim.runner import EpisodeRunner
-from sim.scene import SolverConfig
+from sim.scene import SceneConfig, SolverConfig
 from sim.tasks import get_task, tasks_for
 
 SHORT = Schedule(approach=100, descend=50, grip=30, lift=50, retreat=100, settle=30)
 """360 physics steps per primitive instead of 480."""
+STEP = SceneConfig.timestep
+"""The committed physics step [s]."""
+
+
+def scaled(timestep: float) -> Schedule:
+    """The committed schedule with each phase's duration kept at ``timestep`` (fewer, longer
+    steps)."""
+    return Schedule(*(max(1, round(n * STEP / timestep)) for n in Schedule().segments()))
+
+
 FAST = SolverConfig()
 """The default since issue 10: pyramidal, impratio 1, 5 / 5 iterations, no noslip."""
 BEFORE = SolverConfig(cone="elliptic", impratio=10.0, iterations=20, ls_iterations=20,
@@ -56,31 +67,36 @@ VARIANTS = {
     "pyr_it10": (replace(FAST, iterations=10, ls_iterations=10), Schedule()),
     "ell_imp1_it5": (replace(FAST, cone="elliptic"), Schedule()),
     "fast_short": (FAST, SHORT),
+    "dt3": (FAST, scaled(0.003), 0.003),
+    "dt4": (FAST, scaled(0.004), 0.004),
 }
-"""Named variants: the committed settings, the issue's probe variants, a shorter schedule."""
+"""Named variants: the committed settings, the issue's probe variants, a shorter schedule, and
+longer physics steps with each phase's duration kept (a third entry: the step [s])."""
 
 DEFAULT_TASKS = ("cubes:stack4", "cubes:stairs", "cubes:wall", "shapes:2b2b2r",
                  "shapes:1l2b2r")
 
 
 def parse_variant(text: str) -> tuple[str, SolverConfig, Schedule]:
-    """A named variant, or ``name=cone,impratio,iterations,ls_iterations,noslip`` (with the
-    committed schedule)."""
+    """``(name, solver, schedule, timestep)`` of a named variant, or of
+    ``name=cone,impratio,iterations,ls_iterations,noslip`` (with the committed schedule and
+    step)."""
     if "=" not in text:
         if text not in VARIANTS:
             raise SystemExit(f"unknown variant {text!r}; choose one of {', '.join(VARIANTS)}")
-        return (text, *VARIANTS[text])
+        solver, schedule, *step = VARIANTS[text]
+        return text, solver, schedule, step[0] if step else STEP
     name, spec = text.split("=", 1)
     cone, imp, it, ls, ns = spec.split(",")
-    return name, SolverConfig(cone, float(imp), int(it), int(ls), int(ns)), Schedule()
+    return name, SolverConfig(cone, float(imp), int(it), int(ls), int(ns)), Schedule(), STEP
 
 
 def env_config(args: argparse.Namespace, variant: tuple, nworld: int, env: str = "cubes",
                seed: int = 0) -> EnvConfig:
     """``nworld`` worlds with the variant's solver options and schedule."""
-    _, solver, schedule = variant
+    _, solver, schedule, timestep = variant
     return EnvConfig(env=env, nworld=nworld, device=args.device, seed=seed,
-                     backend=args.backend, solver=solver, schedule=schedule)
+                     backend=args.backend, solver=solver, schedule=schedule, timestep=timestep)
 
 
 def _in_tool_frame(model: mujoco.MjModel, qpos: np.ndarray, site: int, body: int) -> np.ndarray:
@@ -187,6 +203,7 @@ def main() -> None:
         variant = parse_variant(text)
         t0 = time.perf_counter()
         row = dict(variant=variant[0], solver=asdict(variant[1]), schedule=asdict(variant[2]),
+                   timestep=variant[3],
                    speed=[bench_env(env_config(args, variant, n), args.primitives)
                           for n in args.nworld],
                    slip=carry_slip(args, variant, args.slip_worlds) if args.slip_worlds else {},
@@ -202,7 +219,8 @@ def main() -> None:
 
 def print_row(row: dict, flush: bool = False) -> None:
     """One variant: speed per nworld, slip, and expert success per task."""
-    sp = " ".join(f"{s['nworld']}w {s['world_steps_per_s'] / 1e6:.2f}M" for s in row["speed"])
+    sp = " ".join(f"{s['nworld']}w {s['world_steps_per_s'] / 1e6:.2f}M steps "
+                  f"{s['primitives_per_s']:.0f} prim/s" for s in row["speed"])
     sl = row["slip"] or dict(slip_max_mm=None, slip_p95_mm=None, picked=0, worlds=0)
     ex = " ".join(f"{e['task']} {e['success_rate']:.0%}/u{e['unstable']}"
                   f"/v{1e3 * e['settle_max_speed']:.1f}" for e in row["expert"])

@@ -57,6 +57,10 @@ RELEASE_MARGIN = 0.0075
 """A place opens each finger at least this far from where it grips [m], so a hand closed on
 something wider than a cube (two pinched blocks) lets go; for a cube it opens to
 :data:`GRIPPER_RELEASE`."""
+PLACEMENT_TRIES = 200
+"""Uniform candidates per block of an initial placement (:meth:`BatchedEnv.sample_placements`)."""
+PLACEMENT_CHUNK = 512
+"""Worlds whose placements are drawn together (bounds the sampler's memory to ~60 MB)."""
 TOUCH_DIST = 0.002
 """A contact closer than this counts as a finger touching an object [m]."""
 MAX_QVEL = 100.0
@@ -111,6 +115,9 @@ class EnvConfig:
     """Threads of the ``mujoco`` backend (None: every CPU of this process)."""
     solver: SolverConfig = field(default_factory=SolverConfig)
     """MuJoCo solver options (cone, impratio, iterations, noslip)."""
+    timestep: float = SceneConfig.timestep
+    """Physics step [s]; ``schedule`` counts steps, so scale it with the step to keep each
+    phase's duration."""
 
 
 def default_config() -> EnvConfig:
@@ -176,6 +183,26 @@ def _finger_touch(
         touch[w, obj, side] = 1
 
 
+def _first_free(cand: np.ndarray, placed: np.ndarray, need: np.ndarray,
+                head: int = 8) -> np.ndarray:
+    """Index of each world's first candidate of ``cand`` (nw, tries, 2) at least ``need`` (k,)
+    from every one of its ``placed`` centres (nw, k, 2); -1 where none is. The first ``head``
+    candidates are checked first, the rest only for worlds where none of those fits."""
+
+    def first(c: np.ndarray, p: np.ndarray) -> np.ndarray:
+        dx = c[:, :, None, 0] - p[:, None, :, 0]
+        dy = c[:, :, None, 1] - p[:, None, :, 1]
+        good = np.all(np.sqrt(dx * dx + dy * dy) >= need, axis=-1)  # = np.linalg.norm, bit for bit
+        return np.where(good.any(axis=1), good.argmax(axis=1), -1)
+
+    out = first(cand[:, :head], placed)
+    rest = np.flatnonzero(out < 0)
+    if rest.size and cand.shape[1] > head:
+        late = first(cand[rest, head:], placed[rest])
+        out[rest] = np.where(late >= 0, late + head, -1)
+    return out
+
+
 class BatchedEnv:
     """``nworld`` UR5 block worlds on one device, driven by ``step(xy)`` pick/place primitives."""
 
@@ -186,7 +213,8 @@ class BatchedEnv:
         self.device = wp.get_device(config.device)
         self.torch_device = torch.device("cuda", self.device.ordinal) if self.device.is_cuda \
             else torch.device("cpu")
-        self.scene_config = SceneConfig(env=config.env, colors=config.colors, solver=config.solver)
+        self.scene_config = SceneConfig(env=config.env, colors=config.colors,
+                                        timestep=config.timestep, solver=config.solver)
         self.mj_model, self.index = build_model(self.scene_config)
         self.kinds = self.index.kinds
         self.nobj = len(self.kinds)
@@ -253,37 +281,61 @@ class BatchedEnv:
     def sample_placements(self, nworld: int) -> np.ndarray:
         """Random valid initial block poses as free-joint qpos, shape (nworld, nobj, 7).
 
-        Blocks lie flat inside the workspace (2 cm margin) with the documented minimum centre
-        separations; a world whose blocks don't fit after 200 tries per block is resampled whole.
+        Blocks lie flat with their footprints inside the workspace shrunk by 2 cm and the
+        documented minimum centre separations. Each block in turn (widest separation first)
+        takes the first of :data:`PLACEMENT_TRIES` uniform candidates that keeps its distance
+        from the blocks already placed; a world where some block finds none is drawn again
+        whole. All worlds are drawn at once (Shapes, with 8 blocks, needs ~40 whole draws per
+        world), each world's candidates from one contiguous run of the random stream, so a
+        batch where no world is drawn again (Cubes) gets the placements of a world-by-world
+        loop.
         """
+        xy = np.empty((nworld, self.nobj, 2))
+        pending = np.arange(nworld)
+        while pending.size:
+            redraw = []
+            for chunk in np.array_split(pending, -(-pending.size // PLACEMENT_CHUNK)):
+                draws = self.rng.random((chunk.size, self.nobj, PLACEMENT_TRIES, 2))
+                placed, ok = self._place(draws)
+                xy[chunk[ok]] = placed[ok]
+                redraw.append(chunk[~ok])
+            pending = np.concatenate(redraw)
+        yaw = self.rng.uniform(0, 2 * np.pi, (nworld, self.nobj)) if self.config.random_yaw \
+            else np.zeros((nworld, self.nobj))
         out = np.zeros((nworld, self.nobj, 7))
-        order = np.argsort([-BLOCK_SPECS[k].min_separation for k in self.kinds], kind="stable")
-        seps = np.array([BLOCK_SPECS[k].min_separation for k in self.kinds])
-        for w in range(nworld):
-            while True:
-                xy = np.full((self.nobj, 2), np.inf)
-                ok = True
-                for i in order:
-                    half = 0.5 * self.sizes[i, :2].max() + 0.02
-                    cand = self.rng.uniform(
-                        [WORKSPACE_X[0] + half, WORKSPACE_Y[0] + half],
-                        [WORKSPACE_X[1] - half, WORKSPACE_Y[1] - half], size=(200, 2))
-                    need = np.maximum(seps[i], seps)
-                    dist = np.linalg.norm(cand[:, None, :] - xy[None], axis=-1)
-                    good = np.all((dist >= need) | ~np.isfinite(xy[:, 0]), axis=1)
-                    if not good.any():
-                        ok = False
-                        break
-                    xy[i] = cand[np.argmax(good)]
-                if ok:
-                    break
-            yaw = self.rng.uniform(0, 2 * np.pi, self.nobj) if self.config.random_yaw \
-                else np.zeros(self.nobj)
-            out[w, :, :2] = xy
-            out[w, :, 2] = self.sizes[:, 2] / 2
-            out[w, :, 3] = np.cos(yaw / 2)
-            out[w, :, 6] = np.sin(yaw / 2)
+        out[..., :2] = xy
+        out[..., 2] = self.sizes[:, 2] / 2
+        out[..., 3] = np.cos(yaw / 2)
+        out[..., 6] = np.sin(yaw / 2)
         return out
+
+    def _place(self, draws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One whole draw per world from ``draws`` (nw, nobj, tries, 2) uniform in [0, 1): the
+        block centres (nw, nobj, 2) and whether every block found a free candidate (nw,)."""
+        seps = np.array([BLOCK_SPECS[k].min_separation for k in self.kinds])
+        order = np.argsort(-seps, kind="stable")
+        half = self._placement_half_extents()
+        xy = np.zeros((len(draws), self.nobj, 2))
+        alive = np.arange(len(draws))  # worlds whose blocks all fitted so far
+        for j, i in enumerate(order):
+            low = np.array([WORKSPACE_X[0], WORKSPACE_Y[0]]) + half[i]
+            high = np.array([WORKSPACE_X[1], WORKSPACE_Y[1]]) - half[i]
+            cand = low + (high - low) * draws[alive, j]  # exactly Generator.uniform(low, high)
+            first = _first_free(cand, xy[alive][:, order[:j]], np.maximum(seps[i], seps[order[:j]]))
+            fits = first >= 0
+            xy[alive[fits], i] = cand[fits, first[fits]]
+            alive = alive[fits]
+        ok = np.zeros(len(draws), bool)
+        ok[alive] = True
+        return xy, ok
+
+    def _placement_half_extents(self) -> np.ndarray:
+        """(nobj, 2) how far each block's centre keeps from the workspace's edges: its footprint's
+        half-extents (half its diagonal in both axes with a random yaw) plus a 2 cm margin."""
+        half = 0.5 * self.sizes[:, :2]
+        if self.config.random_yaw:
+            half = np.repeat(np.linalg.norm(half, axis=1, keepdims=True), 2, axis=1)
+        return half + 0.02
 
     def reset(self, mask: np.ndarray | None = None, block_qpos: np.ndarray | None = None) -> None:
         """Reset the worlds in ``mask`` (all if None) to home with new random block placements.

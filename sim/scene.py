@@ -120,6 +120,10 @@ class SceneConfig:
         )
     )
 
+    def __post_init__(self) -> None:
+        if not self.timestep > 0:
+            raise ValueError(f"timestep must be > 0 s, got {self.timestep}")
+
 
 def default_config() -> SceneConfig:
     """Scene defaults: Cubes, one colour, 2 ms step, two 90 × 90 side cameras."""

@@ -11,7 +11,8 @@ import torch
 import warp as wp
 
 from sim import ik
-from sim.env import BatchedEnv, EnvConfig, held_objects
+from sim.blocks import BLOCK_SPECS, WORKSPACE_X, WORKSPACE_Y
+from sim.env import PLACEMENT_TRIES, BatchedEnv, EnvConfig, held_objects
 from sim.scene import HOME_QPOS, TOOL_OFFSET, build_model, default_config
 
 
@@ -178,3 +179,64 @@ def test_exported_model_replays_in_mujoco(env: BatchedEnv, tmp_path):
     data.qpos[:] = env.world_qpos()[1]
     mujoco.mj_forward(model, data)
     np.testing.assert_allclose(data.xpos, env.xpos[1].double().numpy(), atol=1e-4)
+
+
+def _placements_world_by_world(env: BatchedEnv, nworld: int) -> np.ndarray:
+    """The sampler before it drew all worlds at once: one world, one block at a time."""
+    seps = np.array([BLOCK_SPECS[k].min_separation for k in env.kinds])
+    out = np.zeros((nworld, env.nobj, 7))
+    out[..., 2], out[..., 3] = env.sizes[:, 2] / 2, 1.0
+    for w in range(nworld):
+        while True:
+            xy = np.full((env.nobj, 2), np.inf)
+            for i in np.argsort(-seps, kind="stable"):
+                half = 0.5 * env.sizes[i, :2].max() + 0.02
+                cand = env.rng.uniform([WORKSPACE_X[0] + half, WORKSPACE_Y[0] + half],
+                                       [WORKSPACE_X[1] - half, WORKSPACE_Y[1] - half],
+                                       size=(PLACEMENT_TRIES, 2))
+                dist = np.linalg.norm(cand[:, None, :] - xy[None], axis=-1)
+                good = np.all((dist >= np.maximum(seps[i], seps)) | ~np.isfinite(xy[:, 0]), 1)
+                if not good.any():
+                    break
+                xy[i] = cand[np.argmax(good)]
+            else:
+                break
+        out[w, :, :2] = xy
+    return out
+
+
+def test_cubes_placements_equal_the_world_by_world_sampler():
+    """All worlds are drawn at once, each from one contiguous run of the random stream, so Cubes
+    (where no world is ever drawn again) keeps every placement, and every recorded dataset."""
+    env = BatchedEnv(EnvConfig(nworld=1))
+    for seed in (0, 1):
+        env.rng = np.random.default_rng(seed)
+        reference = _placements_world_by_world(env, 600)
+        env.rng = np.random.default_rng(seed)
+        np.testing.assert_array_equal(env.sample_placements(600), reference)
+
+
+@pytest.mark.parametrize("random_yaw", [False, True])
+def test_shapes_placements_keep_margin_and_separations(random_yaw):
+    env = BatchedEnv(EnvConfig(env="shapes", nworld=1, seed=2, random_yaw=random_yaw))
+    nworld = 8 if random_yaw else 200  # a yawed brick needs room for its diagonal: slower
+    q = env.sample_placements(nworld)
+    half = 0.5 * env.sizes[:, :2]
+    if random_yaw:  # any yaw: the footprint reaches out to its half diagonal
+        half = np.repeat(np.linalg.norm(half, axis=1, keepdims=True), 2, axis=1)
+    lo = np.array([WORKSPACE_X[0], WORKSPACE_Y[0]]) + half + 0.02
+    hi = np.array([WORKSPACE_X[1], WORKSPACE_Y[1]]) - half - 0.02
+    assert ((q[..., :2] >= lo) & (q[..., :2] <= hi)).all()
+    seps = np.array([BLOCK_SPECS[k].min_separation for k in env.kinds])
+    dist = np.linalg.norm(q[:, :, None, :2] - q[:, None, :, :2], axis=-1)
+    off = ~np.eye(env.nobj, dtype=bool)
+    assert (dist[:, off] >= np.maximum(seps[:, None], seps[None])[off]).all()
+    np.testing.assert_allclose(q[..., 2], np.broadcast_to(env.sizes[:, 2] / 2, (nworld, env.nobj)))
+    yaw = 2 * np.arctan2(q[..., 6], q[..., 3])
+    assert (np.ptp(yaw) > 1.0) == random_yaw
+    if random_yaw:
+        return
+    # the widest-separated block goes first, uniformly over its range: its spread is that
+    # of a uniform draw (std = range / sqrt 12), not squeezed towards the middle
+    first = int(np.argmax(seps))
+    np.testing.assert_allclose(q[:, first, :2].std(0), (hi - lo)[first] / np.sqrt(12), rtol=0.2)

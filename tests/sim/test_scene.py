@@ -28,3 +28,17 @@ def test_solver_options_reach_the_model():
 def test_bad_solver_options_are_refused(kw, match):
     with pytest.raises(ValueError, match=match):
         SolverConfig(**kw)
+
+
+def test_timestep_reaches_the_model_from_the_env_config():
+    from sim.env import BatchedEnv, EnvConfig
+
+    env = BatchedEnv(EnvConfig(nworld=1, timestep=0.004))
+    assert env.mj_model.opt.timestep == 0.004
+    assert EnvConfig().timestep == SceneConfig().timestep == 0.002
+
+
+@pytest.mark.parametrize("step", [0.0, -0.002])
+def test_bad_timestep_is_refused(step):
+    with pytest.raises(ValueError, match="timestep must be > 0"):
+        SceneConfig(timestep=step)

@@ -5,7 +5,7 @@ A dataset is a directory::
     DIR/
       manifest.json              what the dataset is and which shards it holds (see below)
       config.json                the resolved config of the run that made it
-      shards/shard-000000.npz    np.savez_compressed archives, one per shard index
+      shards/shard-000000.npz    npz archives (zlib level :data:`SHARD_ZLIB_LEVEL`), one per shard
 
 ``manifest.json`` holds ``schema_version`` (= :data:`SCHEMA_VERSION`), ``kind``
 (``"transitions"`` or ``"ranking"``), ``env``, ``split``, ``tasks`` (task names; the ``task``
@@ -72,10 +72,12 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+import zipfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 import torch
@@ -95,6 +97,10 @@ KINDS = ("transitions", "ranking")
 MANIFEST = "manifest.json"
 CONFIG = "config.json"
 SHARD_DIR = "shards"
+SHARD_ZLIB_LEVEL = 3
+"""Deflate level of the shards' npz members: on recorded Cubes shards 2.4x faster to write than
+``np.savez_compressed``'s level 6, for 1.3x the bytes (benchmarks/RESULTS.md). The last shard of
+a collection is compressed after the simulation ends, so this is wall time."""
 """Temporary files (shards and manifest being written) start with this; never in a manifest."""
 RGB_CHANNELS = (0, 1, 2, 7, 8, 9)
 """Channels of ``FactoredState.images`` holding RGB (view 0, then view 1)."""
@@ -472,7 +478,7 @@ class DatasetWriter:
         n = _check_arrays(self.meta, arrays, f"shard {name}")
         final = self.shard_dir / name
         with atomic_open(final, "wb") as f:
-            np.savez_compressed(f, **arrays)
+            write_npz(f, arrays)
         entry = dict(index=int(index), name=name, sha256=_sha256(final),
                      bytes=final.stat().st_size, **_counts(self.meta["kind"], arrays, n))
         shards = sorted([*self.manifest["shards"], entry], key=lambda s: s["index"])
@@ -484,6 +490,15 @@ class DatasetWriter:
 
     def _write_manifest(self) -> None:
         atomic_write_bytes(self.path / MANIFEST, json.dumps(self.manifest, indent=2).encode())
+
+
+def write_npz(file: BinaryIO, arrays: dict[str, np.ndarray]) -> None:
+    """``arrays`` as an npz archive (what ``np.savez_compressed`` writes, at
+    :data:`SHARD_ZLIB_LEVEL`); ``np.load`` reads it."""
+    with zipfile.ZipFile(file, "w", zipfile.ZIP_DEFLATED, compresslevel=SHARD_ZLIB_LEVEL) as zf:
+        for key, value in arrays.items():
+            with zf.open(f"{key}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
 
 
 # --------------------------------------------------------------------- loading

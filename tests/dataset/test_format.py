@@ -4,12 +4,14 @@ round trip, observation rebuild against FactoredState, transitions, corruption, 
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
 import torch
 
+import dataset.format
 from dataset.format import (
     MANIFEST,
     SCHEMA_VERSION,
@@ -478,11 +480,11 @@ def test_shard_writes_are_atomic(recorded, tmp_path, monkeypatch):
     writer = _write(recorded, out, split=((0, 2),))
     before = (out / MANIFEST).read_text()
 
-    def crash(f, **arrays):
+    def crash(f, arrays):
         f.write(b"PK\x03\x04 half a zip")
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(np, "savez_compressed", crash)
+    monkeypatch.setattr(dataset.format, "write_npz", crash)
     with pytest.raises(KeyboardInterrupt):
         writer.write_shard(1, concat_frames(recorded.episodes[2:]))
     monkeypatch.undo()
@@ -524,3 +526,17 @@ def test_ranking_round_trip(recorded, tmp_path):
     with pytest.raises(DatasetError, match="'actions' must be finite"):
         bad = {**arrays, "actions": np.full_like(actions, np.nan)}
         DatasetWriter(tmp_path / "bad", meta).write_shard(0, bad)
+
+
+def test_write_npz_is_an_npz_at_the_shard_level(tmp_path):
+    arrays = dict(crops=np.arange(6000, dtype=np.uint8).reshape(10, 600) % 7,
+                  pos=np.linspace(0, 1, 30, dtype=np.float32).reshape(10, 3))
+    with open(tmp_path / "a.npz", "wb") as f:
+        dataset.format.write_npz(f, arrays)
+    with np.load(tmp_path / "a.npz") as z:
+        assert sorted(z.files) == ["crops", "pos"]
+        for k, v in arrays.items():
+            np.testing.assert_array_equal(z[k], v)
+            assert z[k].dtype == v.dtype
+    with zipfile.ZipFile(tmp_path / "a.npz") as zf:
+        assert {i.compress_type for i in zf.infolist()} == {zipfile.ZIP_DEFLATED}

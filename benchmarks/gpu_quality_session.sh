@@ -36,6 +36,8 @@
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD:${PYTHONPATH:-} PYTHONUNBUFFERED=1 FWM_PROGRESS=1
 . "$(dirname "$0")/gpu_out.sh"; Q=/tmp/fwm-q; mkdir -p $Q
+trap 'log "stopped by SIGTERM"; copy_outputs; bundle; exit 143' TERM  # a call cut at its limit
+# (or by `timeout`) still brings back what the stage wrote so far
 DEADLINE=${DEADLINE:-560}; DEV=${DEV:-cuda}
 OVERRIDES=${OVERRIDES:-collect.worlds=8192 train.ensemble=5 train.epochs=15 train.lr=5e-4
   train.precision=tf32 evaluate.episodes=256 evaluate.examples=200 evaluate.worlds=512

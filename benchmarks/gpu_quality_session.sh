@@ -17,8 +17,8 @@
 #   warm          the same in a new process, in the cache the last `cold` or `aot` filled (warm
 #                 start-up); e.g. COLLECT_WORLDS="10240 20480 32768" TAG=wide for fuller waves
 #                 (TAG names the JSON: collect_warm_wide.json); POLICY_THREADS="16 1": one row
-#                 per policy thread count (collect_throughput.py --policy-threads); COLLECT_ENV=shapes
-#                 for Shapes (TAG=shapes names its JSON)
+#                 per policy thread count (collect_throughput.py --policy-threads);
+#                 COLLECT_ENV=shapes for Shapes (TAG=shapes names its JSON)
 #   physics       sim_throughput.py, $PHYSICS_ENVS (default cubes shapes) at 4,096 and 8,192
 #                 worlds, plain MuJoCo (all CPU threads) beside it at 4,096, in the last stage's
 #                 kernel cache if any
@@ -60,7 +60,7 @@ copy_outputs() {  # small files only: logs, configs, summaries, metrics, the rep
   cp $Q/expert_all_tasks.json "$OUT/" 2>/dev/null; [ -d $Q/run ] || return 0
   (cd $Q/run && find . -name '*.json' -size -2M -o -name '*.md' -o -name '*.html' \
      -o -name '*.png' -size -3M -o -name 'events.out.tfevents*' -size -4M \
-     | grep --line-buffered -v '/shards/\|/checkpoints/' | tar -cf - -T - 2>/dev/null) | (mkdir -p "$OUT/run" \
+     | grep -v '/shards/\|/checkpoints/' | tar -cf - -T - 2>/dev/null) | (mkdir -p "$OUT/run" \
      && tar -xf - -C "$OUT/run")
 }
 
@@ -71,8 +71,8 @@ for stage in "$@"; do
     torch)
       python benchmarks/gnn_variants.py --device $DEV --members 20 --precisions bf16 \
         --variants ${VARIANTS:-committed gram edges} --out "$OUT/gnn_variants_m20.json" \
-        --profile "$OUT/decide_profile_m20.txt" 2>&1 | grep --line-buffered -v 'Warning\|check(' \
-        | tee -a "$OUT/session.log"
+        --profile "$OUT/decide_profile_m20.txt" 2>&1 \
+        | grep --line-buffered -v 'Warning\|check(' | tee -a "$OUT/session.log"
       python benchmarks/gnn_variants.py --device $DEV --members 1 --precisions bf16 \
         --variants ${VARIANTS:-committed gram edges} --out "$OUT/gnn_variants_m1.json" 2>&1 \
         | grep --line-buffered -v 'Warning\|check(' | tee -a "$OUT/session.log" ;;
@@ -81,8 +81,8 @@ for stage in "$@"; do
         ( [ $v = ab ] && export PYTHONPATH=$AB:$PYTHONPATH
           python benchmarks/train_throughput.py --device $DEV --members 20 --batches 10 \
             --warmup 2 --precisions bf16-autocast tf32 --compile \
-            --out "$OUT/train_throughput_compile_$v.json" ) 2>&1 | grep --line-buffered -v 'Warning\|check(' \
-          | tee -a "$OUT/session.log"
+            --out "$OUT/train_throughput_compile_$v.json" ) 2>&1 \
+          | grep --line-buffered -v 'Warning\|check(' | tee -a "$OUT/session.log"
       done ;;
     cold|warm|aot)  # issue 10's goal: 200k transitions in <= 2 min, start-up included
       case $stage in  # each names its kernel cache; Warp's default cache is never used
@@ -96,14 +96,16 @@ for stage in "$@"; do
         python benchmarks/collect_throughput.py --device $DEV --env ${COLLECT_ENV:-cubes} \
           --worlds ${COLLECT_WORLDS:-8192} \
           --transitions ${COLLECT_TRANSITIONS:-204800} \
-          ${POLICY_THREADS:+--policy-threads $POLICY_THREADS} --out "$OUT/collect_${stage}${TAG:+_$TAG}.json" ) 2>&1 \
+          ${POLICY_THREADS:+--policy-threads $POLICY_THREADS} \
+          --out "$OUT/collect_${stage}${TAG:+_$TAG}.json" ) 2>&1 \
         | tr '\r' '\n' | grep --line-buffered -v '^Module \|it/s\]$' | tee -a "$OUT/session.log" ;;
     physics)  # issue 10: world-steps/s per env, side by side with plain MuJoCo
       for e in ${PHYSICS_ENVS:-cubes shapes}; do
         ( [ -s $Q/cache ] && export WARP_CACHE_PATH=$(cat $Q/cache)
           python benchmarks/sim_throughput.py --device $DEV --env $e --nworld 4096 8192 \
             --primitives 2 --columns mjwarp mujoco --mujoco-max-nworld 4096 \
-            --out "$OUT/sim_throughput_$e.json" ) 2>&1 | grep --line-buffered -v '^Module ' | tee -a "$OUT/session.log"
+            --out "$OUT/sim_throughput_$e.json" ) 2>&1 | grep --line-buffered -v '^Module ' \
+          | tee -a "$OUT/session.log"
       done ;;
     pipeline-bg)
       bg pipeline "python -m fwm pipeline --preset cubes-paper --device $DEV --out $Q/run \
@@ -113,12 +115,14 @@ for stage in "$@"; do
         || [ $SECONDS -ge $DEADLINE ]; do sleep 5; done
       log "$(step)" ;;
     experts-bg)
-      bg experts "python benchmarks/solver_sweep.py --device $DEV --variants ${EXPERT_VARIANTS:-fast} --nworld \
-        --slip-worlds 0 --tasks all --episodes ${EPISODES:-100} --out $Q/expert_all_tasks.json" ;;
+      bg experts "python benchmarks/solver_sweep.py --device $DEV \
+        --variants ${EXPERT_VARIANTS:-fast} --nworld --slip-worlds 0 --tasks all \
+        --episodes ${EPISODES:-100} --out $Q/expert_all_tasks.json" ;;
     oracle)
       python -m fwm plan oracle --env cubes --tasks train zero_shot \
         --episodes ${ORACLE_EPISODES:-100} --worlds ${ORACLE_EPISODES:-100} --grid ${ORACLE_GRID:-100} \
-        --device $DEV --out $Q/oracle --overwrite 2>&1 | tr '\r' '\n' | grep --line-buffered -v 'it/s\]$' \
+        --device $DEV --out $Q/oracle --overwrite 2>&1 | tr '\r' '\n' \
+        | grep --line-buffered -v 'it/s\]$' \
         | tail -5 | tee -a "$OUT/session.log"
       cp $Q/oracle/summary.json "$OUT/oracle_cubes_summary.json" ;;
     wait)

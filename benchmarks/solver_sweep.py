@@ -59,33 +59,32 @@ BEFORE = SolverConfig(cone="elliptic", impratio=10.0, iterations=20, ls_iteratio
                       noslip_iterations=4)
 """The settings before issue 10 (named ``committed`` in the results of 2026-12-15)."""
 VARIANTS = {
-    "committed": (BEFORE, Schedule()),
-    "noslip0": (replace(BEFORE, noslip_iterations=0), Schedule()),
+    "committed": (BEFORE, Schedule(), STEP),
+    "noslip0": (replace(BEFORE, noslip_iterations=0), Schedule(), STEP),
     "noslip0_it5": (replace(BEFORE, iterations=5, ls_iterations=5, noslip_iterations=0),
-                    Schedule()),
-    "fast": (FAST, Schedule()),
-    "pyr_it10": (replace(FAST, iterations=10, ls_iterations=10), Schedule()),
-    "ell_imp1_it5": (replace(FAST, cone="elliptic"), Schedule()),
-    "fast_short": (FAST, SHORT),
+                    Schedule(), STEP),
+    "fast": (FAST, Schedule(), STEP),
+    "pyr_it10": (replace(FAST, iterations=10, ls_iterations=10), Schedule(), STEP),
+    "ell_imp1_it5": (replace(FAST, cone="elliptic"), Schedule(), STEP),
+    "fast_short": (FAST, SHORT, STEP),
     "dt3": (FAST, scaled(0.003), 0.003),
     "dt4": (FAST, scaled(0.004), 0.004),
 }
-"""Named variants: the committed settings, the issue's probe variants, a shorter schedule, and
-longer physics steps with each phase's duration kept (a third entry: the step [s])."""
+"""Named variants ``(solver, schedule, physics step [s])``: the committed settings, the issue's
+probe variants, a shorter schedule, and longer steps with each phase's duration kept."""
 
 DEFAULT_TASKS = ("cubes:stack4", "cubes:stairs", "cubes:wall", "shapes:2b2b2r",
                  "shapes:1l2b2r")
 
 
-def parse_variant(text: str) -> tuple[str, SolverConfig, Schedule]:
+def parse_variant(text: str) -> tuple[str, SolverConfig, Schedule, float]:
     """``(name, solver, schedule, timestep)`` of a named variant, or of
     ``name=cone,impratio,iterations,ls_iterations,noslip`` (with the committed schedule and
     step)."""
     if "=" not in text:
         if text not in VARIANTS:
             raise SystemExit(f"unknown variant {text!r}; choose one of {', '.join(VARIANTS)}")
-        solver, schedule, *step = VARIANTS[text]
-        return text, solver, schedule, step[0] if step else STEP
+        return (text, *VARIANTS[text])
     name, spec = text.split("=", 1)
     cone, imp, it, ls, ns = spec.split(",")
     return name, SolverConfig(cone, float(imp), int(it), int(ls), int(ns)), Schedule(), STEP

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import IO, Any
 
 TMP_PREFIX = ".tmp-"
+"""Temporary files (shards and manifest being written) start with this; never in a manifest."""
 
 
 @contextmanager

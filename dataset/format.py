@@ -101,7 +101,6 @@ SHARD_ZLIB_LEVEL = 3
 """Deflate level of the shards' npz members: on recorded Cubes shards 2.4x faster to write than
 ``np.savez_compressed``'s level 6, for 1.3x the bytes (benchmarks/RESULTS.md). The last shard of
 a collection is compressed after the simulation ends, so this is wall time."""
-"""Temporary files (shards and manifest being written) start with this; never in a manifest."""
 RGB_CHANNELS = (0, 1, 2, 7, 8, 9)
 """Channels of ``FactoredState.images`` holding RGB (view 0, then view 1)."""
 META_KEYS = ("kind", "env", "split", "tasks", "nobj", "image_size", "crop_size", "obs",

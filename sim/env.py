@@ -25,7 +25,13 @@ import torch
 import warp as wp
 
 from sim import ik
-from sim.blocks import BLOCK_SPECS, WORKSPACE_CENTER, WORKSPACE_X, WORKSPACE_Y, block_sizes
+from sim.blocks import (
+    BLOCK_SPECS,
+    WORKSPACE_CENTER,
+    WORKSPACE_HI,
+    WORKSPACE_LO,
+    block_sizes,
+)
 from sim.physics import OVERFLOW_UNSTABLE, make_physics, resolve_backend
 from sim.scene import (
     ARM_KP,
@@ -203,6 +209,26 @@ def _first_free(cand: np.ndarray, placed: np.ndarray, need: np.ndarray,
     return out
 
 
+def _place(draws: np.ndarray, seps: np.ndarray, half: np.ndarray,
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """One whole placement per world from ``draws`` (nw, nobj, tries, 2) uniform in [0, 1), with
+    each block's minimum separation ``seps`` (nobj,) and edge distance ``half`` (nobj, 2): the
+    block centres (nw, nobj, 2) and whether every block found a free candidate (nw,)."""
+    order = np.argsort(-seps, kind="stable")
+    xy = np.zeros((len(draws), len(seps), 2))
+    alive = np.arange(len(draws))  # worlds whose blocks all fitted so far
+    for j, i in enumerate(order):
+        low, high = WORKSPACE_LO + half[i], WORKSPACE_HI - half[i]
+        cand = low + (high - low) * draws[alive, j]  # exactly Generator.uniform(low, high)
+        first = _first_free(cand, xy[alive][:, order[:j]], np.maximum(seps[i], seps[order[:j]]))
+        fits = first >= 0
+        xy[alive[fits], i] = cand[fits, first[fits]]
+        alive = alive[fits]
+    ok = np.zeros(len(draws), bool)
+    ok[alive] = True
+    return xy, ok
+
+
 class BatchedEnv:
     """``nworld`` UR5 block worlds on one device, driven by ``step(xy)`` pick/place primitives."""
 
@@ -291,12 +317,14 @@ class BatchedEnv:
         loop.
         """
         xy = np.empty((nworld, self.nobj, 2))
+        seps = np.array([BLOCK_SPECS[k].min_separation for k in self.kinds])
+        half = self._placement_half_extents()
         pending = np.arange(nworld)
         while pending.size:
             redraw = []
             for chunk in np.array_split(pending, -(-pending.size // PLACEMENT_CHUNK)):
                 draws = self.rng.random((chunk.size, self.nobj, PLACEMENT_TRIES, 2))
-                placed, ok = self._place(draws)
+                placed, ok = _place(draws, seps, half)
                 xy[chunk[ok]] = placed[ok]
                 redraw.append(chunk[~ok])
             pending = np.concatenate(redraw)
@@ -308,26 +336,6 @@ class BatchedEnv:
         out[..., 3] = np.cos(yaw / 2)
         out[..., 6] = np.sin(yaw / 2)
         return out
-
-    def _place(self, draws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """One whole draw per world from ``draws`` (nw, nobj, tries, 2) uniform in [0, 1): the
-        block centres (nw, nobj, 2) and whether every block found a free candidate (nw,)."""
-        seps = np.array([BLOCK_SPECS[k].min_separation for k in self.kinds])
-        order = np.argsort(-seps, kind="stable")
-        half = self._placement_half_extents()
-        xy = np.zeros((len(draws), self.nobj, 2))
-        alive = np.arange(len(draws))  # worlds whose blocks all fitted so far
-        for j, i in enumerate(order):
-            low = np.array([WORKSPACE_X[0], WORKSPACE_Y[0]]) + half[i]
-            high = np.array([WORKSPACE_X[1], WORKSPACE_Y[1]]) - half[i]
-            cand = low + (high - low) * draws[alive, j]  # exactly Generator.uniform(low, high)
-            first = _first_free(cand, xy[alive][:, order[:j]], np.maximum(seps[i], seps[order[:j]]))
-            fits = first >= 0
-            xy[alive[fits], i] = cand[fits, first[fits]]
-            alive = alive[fits]
-        ok = np.zeros(len(draws), bool)
-        ok[alive] = True
-        return xy, ok
 
     def _placement_half_extents(self) -> np.ndarray:
         """(nobj, 2) how far each block's centre keeps from the workspace's edges: its footprint's

@@ -19,9 +19,10 @@
 #                 (TAG names the JSON: collect_warm_wide.json); POLICY_THREADS="16 1": one row
 #                 per policy thread count (collect_throughput.py --policy-threads);
 #                 COLLECT_ENV=shapes for Shapes (TAG=shapes names its JSON)
-#   physics       sim_throughput.py, $PHYSICS_ENVS (default cubes shapes) at 4,096 and 8,192
-#                 worlds, plain MuJoCo (all CPU threads) beside it at 4,096, in the last stage's
-#                 kernel cache if any
+#   physics       sim_throughput.py, $PHYSICS_ENVS (default cubes shapes) at $PHYSICS_WORLDS
+#                 (default 4,096 and 8,192) worlds, plain MuJoCo (all CPU threads) beside it at
+#                 4,096, in the last stage's kernel cache if any; POLICY_STEPS=K adds K
+#                 data-policy steps per env, their physics timed alone (collection's primitives)
 #   pipeline-bg   fwm pipeline --preset cubes-paper (+ $OVERRIDES) in the background
 #   wait-collect  wait until the pipeline's collect step has finished
 #   experts-bg    optimal expert, 21 tasks x $EPISODES episodes, on MJWarp (solver_sweep.py;
@@ -102,8 +103,9 @@ for stage in "$@"; do
     physics)  # issue 10: world-steps/s per env, side by side with plain MuJoCo
       for e in ${PHYSICS_ENVS:-cubes shapes}; do
         ( [ -s $Q/cache ] && export WARP_CACHE_PATH=$(cat $Q/cache)
-          python benchmarks/sim_throughput.py --device $DEV --env $e --nworld 4096 8192 \
-            --primitives 2 --columns mjwarp mujoco --mujoco-max-nworld 4096 \
+          python benchmarks/sim_throughput.py --device $DEV --env $e \
+            --nworld ${PHYSICS_WORLDS:-4096 8192} --primitives 2 --policy-steps ${POLICY_STEPS:-0} \
+            --columns mjwarp mujoco --mujoco-max-nworld 4096 \
             --out "$OUT/sim_throughput_$e.json" ) 2>&1 | grep --line-buffered -v '^Module ' \
           | tee -a "$OUT/session.log"
       done ;;

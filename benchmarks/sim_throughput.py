@@ -12,6 +12,11 @@ in the same run:
   (the ctrl trajectory that the env's primitive produced), started from the env's world state:
   what the physics alone costs.
 
+With ``--policy-steps K``, each env column then runs K steps of the data policy (the one
+collection uses, through the same :class:`sim.runner.EpisodeRunner`) and times their physics
+alone: the primitives of collection, where blocks are carried, stacked and dropped on each other,
+beside the picks of blocks lying apart.
+
 Prints a table and writes JSON (after every measurement, so a crash keeps what was measured).
 
     python benchmarks/sim_throughput.py --device cuda --nworld 1024 2048 4096 8192 --out r.json
@@ -26,6 +31,7 @@ import json
 import os
 import platform
 import time
+from contextlib import contextmanager
 
 import mujoco
 import numpy as np
@@ -34,11 +40,14 @@ from mujoco import rollout
 
 from sim.env import BatchedEnv, EnvConfig
 from sim.physics import default_threads
+from sim.runner import EpisodeRunner
+from sim.tasks import tasks_for
 
 
-def bench_env(config: EnvConfig, primitives: int) -> dict:
+def bench_env(config: EnvConfig, primitives: int, policy_steps: int = 0) -> dict:
     """Time ``primitives`` pick primitives in the worlds of ``config`` (after a warm-up
-    primitive that compiles kernels and captures the CUDA graph, timed as ``warmup_s``)."""
+    primitive that compiles kernels and captures the CUDA graph, timed as ``warmup_s``), then
+    ``policy_steps`` data-policy steps (:func:`bench_policy`)."""
     env = BatchedEnv(config)
     t0 = time.perf_counter()
     env.step(env.object_poses()[0][:, 0, :2])
@@ -56,7 +65,36 @@ def bench_env(config: EnvConfig, primitives: int) -> dict:
                physics_steps_per_primitive=steps, unstable=env.unstable_count)
     if env.backend == "mujoco":
         out["threads"] = env.physics.threads
+    if policy_steps:
+        out["data_policy"] = bench_policy(env, policy_steps)
     return out
+
+
+def bench_policy(env: BatchedEnv, steps: int) -> dict:
+    """Physics seconds of each of ``steps`` data-policy steps in ``env`` (the training tasks
+    round robin, as collection assigns them; episodes restart as they end), waiting for the
+    device after each, and the contacts per world at the end."""
+    tasks = tasks_for(env.config.env, "train")
+    times: list[float] = []
+
+    @contextmanager
+    def timer(stage: str):
+        start = time.perf_counter()
+        yield
+        if stage == "physics":
+            if env.backend == "warp":
+                wp.synchronize_device(env.device)
+            times.append(time.perf_counter() - start)
+
+    runner = EpisodeRunner.with_experts(env, tasks, "data", seed=0,
+                                        task_of=np.arange(env.nworld) % len(tasks), timer=timer)
+    for _ in range(steps):
+        runner.step()
+    sec = float(np.median(times))
+    return dict(steps=steps, seconds=times, seconds_per_primitive=sec,
+                primitives_per_s=env.nworld / sec,
+                world_steps_per_s=env.nworld * env.config.schedule.total / sec,
+                unstable=env.unstable_count, peak_usage=env.peak_usage())
 
 
 def bench_rollout(env_name: str, nworld: int, primitives: int, threads: int) -> dict:
@@ -96,12 +134,21 @@ def _line(label: str, n: int, r: dict) -> str:
             f"{r['primitives_per_s']:9.2f} prim/s")
 
 
+def _print_env(label: str, n: int, r: dict) -> None:
+    print(_line(label, n, r), flush=True)
+    if "data_policy" in r:
+        print(_line(f"{label} data policy", n, r["data_policy"]), flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu", help="device of the MJWarp column")
     parser.add_argument("--env", default="cubes", choices=["cubes", "shapes"])
     parser.add_argument("--nworld", type=int, nargs="+", default=[1, 4, 16])
     parser.add_argument("--primitives", type=int, default=3)
+    parser.add_argument("--policy-steps", type=int, default=0,
+                        help="then this many data-policy steps per env column (their physics "
+                             "timed alone)")
     parser.add_argument("--threads", type=int, default=None,
                         help="threads of the plain-MuJoCo columns (default: all CPU threads)")
     parser.add_argument("--columns", nargs="+", default=["mjwarp", "mujoco_backend", "mujoco"],
@@ -121,8 +168,8 @@ def main() -> None:
         if "mjwarp" in args.columns:
             row["mjwarp"] = bench_env(EnvConfig(env=args.env, nworld=n, device=args.device,
                                                 backend="warp"),
-                                      args.primitives)
-            print(_line(f"MJWarp({args.device})", n, row["mjwarp"]), flush=True)
+                                      args.primitives, args.policy_steps)
+            _print_env(f"MJWarp({args.device})", n, row["mjwarp"])
             _write(args.out, info)
         if n > args.mujoco_max_nworld:
             continue
@@ -130,8 +177,8 @@ def main() -> None:
             row["mujoco_backend"] = bench_env(
                 EnvConfig(env=args.env, nworld=n, device="cpu", backend="mujoco",
                           threads=threads),
-                args.primitives)
-            print(_line(f"mujoco backend (x{threads})", n, row["mujoco_backend"]), flush=True)
+                args.primitives, args.policy_steps)
+            _print_env(f"mujoco backend (x{threads})", n, row["mujoco_backend"])
         if "mujoco" in args.columns:
             row["mujoco"] = bench_rollout(args.env, n, args.primitives, threads)
             print(_line(f"MuJoCo rollout (x{threads})", n, row["mujoco"]), flush=True)

@@ -6,7 +6,8 @@ cameras, factored crops, the data policy and goal checks, and the compressed sha
 camera frames/s, bytes per transition, the GPU-memory high-water mark (torch's
 ``max_memory_allocated`` plus Warp's mempool high-water mark, where CUDA is used) and the
 seconds spent per stage (physics, render, crops, policy, write, other) with the bottleneck
-named, and the share of the simulated world-steps kept as transitions (``--profile`` adds a
+named, the share of the simulated world-steps kept as transitions, and the time end to end
+(set-up + the collection's wall) (``--profile`` adds a
 cProfile per world count). Before timing, ``--warmup-steps`` primitives with the arm at home
 load the kernels and, on CUDA, capture the primitive's graph (the set-up is reported in parts: the
 env and observer built, the first primitive, the first observation); with ``--workers`` > 1 the
@@ -87,7 +88,8 @@ def measure(cfg: CollectConfig, warmup_steps: int, profile: str | None = None) -
     return dict(
         worlds=cfg.worlds, workers=cfg.workers, transitions=summary["counts"]["transitions"],
         episodes=summary["counts"]["episodes"], wall_s=summary["wall_time_s"],
-        setup_s=setup, setup_parts=parts, transitions_per_s=summary["transitions_per_s"],
+        setup_s=setup, setup_parts=parts, end_to_end_s=setup + summary["wall_time_s"],
+        transitions_per_s=summary["transitions_per_s"],
         camera_frames_per_s=summary["camera_frames_per_s"],
         bytes_per_transition=summary["bytes_per_transition"],
         stage_seconds=seconds,
@@ -101,19 +103,21 @@ def measure(cfg: CollectConfig, warmup_steps: int, profile: str | None = None) -
 def table(rows: list[dict]) -> str:
     """The rows as a Markdown table."""
     stages = (*STAGES, "other")
-    head = ("| worlds | workers | policy threads | transitions | wall s | transitions/s | "
-            "camera frames/s | B/transition | kept % | " + " | ".join(f"{s} %" for s in stages)
-            + " | bottleneck | GPU MiB |")
-    lines = [head, "| " + " | ".join(["---:"] * (9 + len(stages)) + ["---", "---:"]) + " |"]
+    head = ("| worlds | workers | policy threads | step ms | transitions | wall s | "
+            "end to end s | transitions/s | camera frames/s | B/transition | kept % | "
+            + " | ".join(f"{s} %" for s in stages) + " | bottleneck | GPU MiB |")
+    lines = [head, "| " + " | ".join(["---:"] * (11 + len(stages)) + ["---", "---:"]) + " |"]
     for r in rows:
         share = [f"{100 * r['stage_share'].get(s, 0.0):.0f}" for s in stages]
         mem = f"{r['gpu_memory']['total_mib']:.0f}" if r["gpu_memory"] else "-"
         threads = r["config"]["policy_threads"] or "default"
-        lines.append(f"| {r['worlds']} | {r['workers']} | {threads} | {r['transitions']} | "
-                     f"{r['wall_s']:.1f} | {r['transitions_per_s']:.2f} | "
-                     f"{r['camera_frames_per_s']:.1f} | {r['bytes_per_transition']:.0f} | "
-                     f"{100 * r['kept_share']:.0f} | " + " | ".join(share)
-                     + f" | {r['bottleneck']} | {mem} |")
+        step = r["config"]["timestep"]
+        cells = [r["worlds"], r["workers"], threads, f"{1e3 * step:g}" if step else "default",
+                 r["transitions"], f"{r['wall_s']:.1f}", f"{r['end_to_end_s']:.1f}",
+                 f"{r['transitions_per_s']:.2f}", f"{r['camera_frames_per_s']:.1f}",
+                 f"{r['bytes_per_transition']:.0f}", f"{100 * r['kept_share']:.0f}", *share,
+                 r["bottleneck"], mem]
+        lines.append("| " + " | ".join(str(c) for c in cells) + " |")
     return "\n".join(lines)
 
 
@@ -131,6 +135,9 @@ def main() -> None:
     p.add_argument("--policy-threads", type=int, nargs="+", default=[None],
                    help="CollectConfig.policy_threads (default: its default); several values: "
                    "one row each, in this order, in one process (later rows start warm)")
+    p.add_argument("--timestep", type=float, nargs="+", default=[None],
+                   help="CollectConfig.timestep [s] (default: the scene's); several values: one "
+                   "row each, side by side in one process")
     p.add_argument("--warmup-steps", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--keep", help="write the datasets under this directory (default: scratch)")
@@ -145,13 +152,13 @@ def main() -> None:
                 gpu=torch.cuda.get_device_name(torch.device(args.device))
                 if args.device.startswith("cuda") else None,
                 torch=torch.__version__, warp=wp.config.version)
-    for worlds, policy_threads in product(args.worlds, args.policy_threads):
+    for worlds, policy_threads, step in product(args.worlds, args.policy_threads, args.timestep):
         cfg = validate(CollectConfig(
             env=args.env, split=args.split, policy=args.policy, transitions=args.transitions,
             shard_size=args.shard_transitions, worlds=worlds, workers=args.workers,
-            seed=args.seed, policy_threads=policy_threads,
+            seed=args.seed, policy_threads=policy_threads, timestep=step,
             device=args.device, out=str(root / f"worlds-{worlds}"), overwrite=True))
-        prof = f"{args.profile}-{worlds}-{policy_threads}.prof" if args.profile else None
+        prof = f"{args.profile}-{worlds}-{policy_threads}-{step}.prof" if args.profile else None
         rows.append(dict(measure(cfg, args.warmup_steps, prof), config=asdict(cfg)))
         Path(args.out).write_text(json.dumps(dict(meta=meta, rows=rows), indent=2))
         print(table(rows[-1:]).split("\n", 2)[-1], flush=True)

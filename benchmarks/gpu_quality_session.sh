@@ -18,11 +18,15 @@
 #                 start-up); e.g. COLLECT_WORLDS="10240 20480 32768" TAG=wide for fuller waves
 #                 (TAG names the JSON: collect_warm_wide.json); POLICY_THREADS="16 1": one row
 #                 per policy thread count (collect_throughput.py --policy-threads);
+#                 TIMESTEP="0.002 0.003": one row per physics step (--timestep);
 #                 COLLECT_ENV=shapes for Shapes (TAG=shapes names its JSON)
 #   physics       sim_throughput.py, $PHYSICS_ENVS (default cubes shapes) at $PHYSICS_WORLDS
 #                 (default 4,096 and 8,192) worlds, plain MuJoCo (all CPU threads) beside it at
 #                 4,096, in the last stage's kernel cache if any; POLICY_STEPS=K adds K
 #                 data-policy steps per env, their physics timed alone (collection's primitives)
+#   ccd           Shapes convex-collision variants $CCD_VARIANTS (default fast ccd16 ccd10):
+#                 physics of table picks and of 5 data-policy steps at 4,096 worlds, and the
+#                 optimal expert on the 16 Shapes tasks x $EPISODES (solver_sweep.py), alone
 #   pipeline-bg   fwm pipeline --preset cubes-paper (+ $OVERRIDES) in the background
 #   wait-collect  wait until the pipeline's collect step has finished
 #   experts-bg    optimal expert, 21 tasks x $EPISODES episodes, on MJWarp (solver_sweep.py;
@@ -97,7 +101,7 @@ for stage in "$@"; do
         python benchmarks/collect_throughput.py --device $DEV --env ${COLLECT_ENV:-cubes} \
           --worlds ${COLLECT_WORLDS:-8192} \
           --transitions ${COLLECT_TRANSITIONS:-204800} \
-          ${POLICY_THREADS:+--policy-threads $POLICY_THREADS} \
+          ${POLICY_THREADS:+--policy-threads $POLICY_THREADS} ${TIMESTEP:+--timestep $TIMESTEP} \
           --out "$OUT/collect_${stage}${TAG:+_$TAG}.json" ) 2>&1 \
         | tr '\r' '\n' | grep --line-buffered -v '^Module \|it/s\]$' | tee -a "$OUT/session.log" ;;
     physics)  # issue 10: world-steps/s per env, side by side with plain MuJoCo
@@ -109,6 +113,13 @@ for stage in "$@"; do
             --out "$OUT/sim_throughput_$e.json" ) 2>&1 | grep --line-buffered -v '^Module ' \
           | tee -a "$OUT/session.log"
       done ;;
+    ccd)  # issue 10: is Shapes collection's physics the prisms' GJK/EPA (35 iterations)?
+      python benchmarks/solver_sweep.py --device $DEV --variants ${CCD_VARIANTS:-fast ccd16 ccd10} \
+        --speed-env shapes --nworld ${CCD_WORLDS:-4096} --primitives 2 --policy-steps 5 \
+        --slip-worlds 0 --tasks $(python -c "from sim.tasks import tasks_for; print(' '.join(
+          f'shapes:{t.name}' for s in ('train', 'zero_shot') for t in tasks_for('shapes', s)))") \
+        --episodes ${EPISODES:-100} --out "$OUT/solver_sweep_shapes_ccd.json" 2>&1 \
+        | grep --line-buffered -v '^Module \|Warning' | tee -a "$OUT/session.log" ;;
     pipeline-bg)
       bg pipeline "python -m fwm pipeline --preset cubes-paper --device $DEV --out $Q/run \
         $OVERRIDES" ;;

@@ -6,8 +6,9 @@ For every variant of ``--variants`` (a :class:`sim.scene.SolverConfig`, a
 backend (``--backend``: MJWarp, or plain MuJoCo on the CPU's threads):
 
 - **speed**: world-steps/s and primitives/s (the figure that compares steps of different
-  lengths) of real pick primitives at each ``--nworld`` (median of
-  ``--primitives`` after a warm-up primitive: ``sim_throughput.bench_env``);
+  lengths) of real pick primitives at each ``--nworld`` in the ``--speed-env`` scene (median of
+  ``--primitives`` after a warm-up primitive: ``sim_throughput.bench_env``), and with
+  ``--policy-steps K`` the physics of K data-policy steps after them (cluttered tables);
 - **carry slip**: ``--slip-worlds`` worlds each pick a block and place it 12 cm away; the
   held block's position in the tool frame is compared between the end of the pick (lifted)
   and the last step before the fingers open (after the carry): max and 95th percentile [mm],
@@ -21,6 +22,9 @@ Prints a table and writes JSON after every variant.
     python benchmarks/solver_sweep.py --device cuda --nworld 4096 --episodes 100 --out s.json
     python benchmarks/solver_sweep.py --device cpu --nworld 4 --episodes 2 --slip-worlds 2 \
         --tasks cubes:stack4 --variants committed fast --out s.json
+    python benchmarks/solver_sweep.py --device cuda --speed-env shapes --nworld 4096 \
+        --policy-steps 5 --slip-worlds 0 --tasks shapes:2b2b2r --variants fast ccd10 nomccd \
+        --out shapes_ccd.json
 """
 
 from __future__ import annotations
@@ -47,12 +51,6 @@ STEP = SceneConfig.timestep
 """The committed physics step [s]."""
 
 
-def scaled(timestep: float) -> Schedule:
-    """The committed schedule with each phase's duration kept at ``timestep`` (fewer, longer
-    steps)."""
-    return Schedule(*(max(1, round(n * STEP / timestep)) for n in Schedule().segments()))
-
-
 FAST = SolverConfig()
 """The default since issue 10: pyramidal, impratio 1, 5 / 5 iterations, no noslip."""
 BEFORE = SolverConfig(cone="elliptic", impratio=10.0, iterations=20, ls_iterations=20,
@@ -67,11 +65,19 @@ VARIANTS = {
     "pyr_it10": (replace(FAST, iterations=10, ls_iterations=10), Schedule(), STEP),
     "ell_imp1_it5": (replace(FAST, cone="elliptic"), Schedule(), STEP),
     "fast_short": (FAST, SHORT, STEP),
-    "dt3": (FAST, scaled(0.003), 0.003),
-    "dt4": (FAST, scaled(0.004), 0.004),
+    "dt3": (FAST, Schedule.at_timestep(0.003), 0.003),
+    "dt4": (FAST, Schedule.at_timestep(0.004), 0.004),
+    "ccd16": (replace(FAST, ccd_iterations=16, ccd_tolerance=1e-4), Schedule(), STEP),
+    "ccd10": (replace(FAST, ccd_iterations=10, ccd_tolerance=1e-4), Schedule(), STEP),
+    "nomccd": (replace(FAST, multiccd=False), Schedule(), STEP),
+    "ccd10_nomccd": (replace(FAST, ccd_iterations=10, ccd_tolerance=1e-4, multiccd=False),
+                     Schedule(), STEP),
 }
 """Named variants ``(solver, schedule, physics step [s])``: the committed settings, the issue's
-probe variants, a shorter schedule, and longer steps with each phase's duration kept."""
+probe variants, a shorter schedule, longer steps with each phase's duration kept, and cheaper
+convex collisions (the Shapes prisms: fewer GJK/EPA iterations at a float32-sized tolerance,
+one contact per convex pair). MJWarp caps EPA at 16 iterations where every convex pair is
+box-box (Cubes) and at ``ccd_iterations`` (MuJoCo's default 35) otherwise (Shapes)."""
 
 DEFAULT_TASKS = ("cubes:stack4", "cubes:stairs", "cubes:wall", "shapes:2b2b2r",
                  "shapes:1l2b2r")
@@ -180,6 +186,11 @@ def main() -> None:
     p.add_argument("--variants", nargs="+", default=list(VARIANTS))
     p.add_argument("--nworld", type=int, nargs="*", default=[4096], help="none: skip speed")
     p.add_argument("--primitives", type=int, default=3)
+    p.add_argument("--speed-env", default="cubes", choices=("cubes", "shapes"),
+                   help="the scene whose speed is timed")
+    p.add_argument("--policy-steps", type=int, default=0,
+                   help="also time the physics of this many data-policy steps per speed row "
+                        "(sim_throughput.py --policy-steps)")
     p.add_argument("--slip-worlds", type=int, default=256, help="0: skip the slip test")
     p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS),
                    help="env:task ..., or 'all' (the 21 tasks of both envs and splits)")
@@ -203,7 +214,8 @@ def main() -> None:
         t0 = time.perf_counter()
         row = dict(variant=variant[0], solver=asdict(variant[1]), schedule=asdict(variant[2]),
                    timestep=variant[3],
-                   speed=[bench_env(env_config(args, variant, n), args.primitives)
+                   speed=[bench_env(env_config(args, variant, n, args.speed_env),
+                                    args.primitives, args.policy_steps)
                           for n in args.nworld],
                    slip=carry_slip(args, variant, args.slip_worlds) if args.slip_worlds else {},
                    expert=[])
@@ -219,7 +231,9 @@ def main() -> None:
 def print_row(row: dict, flush: bool = False) -> None:
     """One variant: speed per nworld, slip, and expert success per task."""
     sp = " ".join(f"{s['nworld']}w {s['world_steps_per_s'] / 1e6:.2f}M steps "
-                  f"{s['primitives_per_s']:.0f} prim/s" for s in row["speed"])
+                  f"{s['primitives_per_s']:.0f} prim/s"
+                  + (f" (data policy {s['data_policy']['primitives_per_s']:.0f})"
+                     if "data_policy" in s else "") for s in row["speed"])
     sl = row["slip"] or dict(slip_max_mm=None, slip_p95_mm=None, picked=0, worlds=0)
     ex = " ".join(f"{e['task']} {e['success_rate']:.0%}/u{e['unstable']}"
                   f"/v{1e3 * e['settle_max_speed']:.1f}" for e in row["expert"])

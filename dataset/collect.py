@@ -43,7 +43,7 @@ from dataset.jobs import (
 )
 from dataset.ranking import ranking_shard
 from dataset.transitions import transition_shard
-from sim.env import BatchedEnv, EnvConfig
+from sim.env import BatchedEnv, EnvConfig, Schedule
 from sim.observation import FactoredObserver, ObservationConfig
 from sim.scene import SceneConfig
 from sim.tasks import default_kinds
@@ -65,11 +65,14 @@ def simulator(cfg: CollectConfig, device: str, threads: int | None = None,
               ) -> tuple[BatchedEnv, FactoredObserver]:
     """This process's worlds and observer for ``cfg`` on ``device`` (``threads``: physics
     threads of the mujoco backend), built once and reused."""
-    key = (cfg.env, cfg.worlds, device, cfg.colors, cfg.backend, threads)
+    key = (cfg.env, cfg.worlds, device, cfg.colors, cfg.backend, threads, cfg.timestep)
     if key not in _WORKER_STATE:
         _WORKER_STATE.clear()
+        step = {} if cfg.timestep is None else dict(
+            timestep=cfg.timestep, schedule=Schedule.at_timestep(cfg.timestep))
         env = BatchedEnv(EnvConfig(env=cfg.env, nworld=cfg.worlds, device=device,
-                                   colors=cfg.colors, backend=cfg.backend, threads=threads))
+                                   colors=cfg.colors, backend=cfg.backend, threads=threads,
+                                   **step))
         _WORKER_STATE[key] = (env, FactoredObserver(env))
     return _WORKER_STATE[key]
 

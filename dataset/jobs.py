@@ -59,6 +59,9 @@ class CollectConfig:
     backend: str = option("auto", help="physics backend: warp (MJWarp), mujoco (plain MuJoCo "
                           "on threads, CPU only); auto is mujoco on the CPU, warp on CUDA",
                           choices=BACKENDS)
+    timestep: float | None = option(None, help="physics step [s] (default: the scene's, 2 ms); "
+                                    "each primitive phase keeps its duration, so 0.003 runs "
+                                    "322 steps per primitive instead of 480")
     workers: int = option(1, help="parallel workers: 1 runs in this process (unless --address "
                           "is given), more use Ray")
     address: str | None = option(None, help="Ray cluster to join (default: RAY_ADDRESS, else "
@@ -138,6 +141,8 @@ def validate(cfg: CollectConfig) -> CollectConfig:
         if getattr(cfg, name) is not None:
             check_min(name.replace("_", " "), getattr(cfg, name), 1)
     check_min("max_resample", cfg.max_resample, 0)
+    require(cfg.timestep is None or cfg.timestep > 0,
+            f"timestep must be > 0 s, got {cfg.timestep}")
     check_min("preview_frames", cfg.preview_frames, 0)
     require(not (cfg.resume and cfg.overwrite), "resume and overwrite exclude each other")
     require(cfg.backend != "mujoco" or not cfg.device.startswith("cuda"),

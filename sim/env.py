@@ -95,6 +95,13 @@ class Schedule:
         """Physics steps of one primitive."""
         return sum(self.segments())
 
+    @classmethod
+    def at_timestep(cls, timestep: float) -> Schedule:
+        """The default schedule with each phase's duration kept at a physics step of
+        ``timestep`` seconds (e.g. 322 steps of 3 ms instead of 480 of 2 ms: each phase rounded)."""
+        return cls(*(max(1, round(n * SceneConfig.timestep / timestep))
+                     for n in cls().segments()))
+
 
 @dataclass
 class EnvConfig:

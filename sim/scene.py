@@ -95,12 +95,23 @@ class SolverConfig:
     iterations: int = 5
     ls_iterations: int = 5
     noslip_iterations: int = 0
+    ccd_iterations: int = 35
+    """GJK/EPA iterations of convex collisions (the prisms, convex meshes, against blocks and
+    pads); MuJoCo's default."""
+    ccd_tolerance: float = 1e-6
+    """GJK/EPA stopping tolerance (MuJoCo's default)."""
+    multiccd: bool = True
+    """Several contacts per convex pair (MuJoCo's default): a prism resting on a face touches
+    at more than one point."""
 
     def __post_init__(self) -> None:
         if self.cone not in CONES:
             raise ValueError(f"unknown cone {self.cone!r}; choose one of {sorted(CONES)}")
-        if min(self.iterations, self.ls_iterations) < 1 or self.noslip_iterations < 0:
-            raise ValueError("solver iterations must be >= 1 and noslip_iterations >= 0")
+        if min(self.iterations, self.ls_iterations, self.ccd_iterations) < 1 \
+                or self.noslip_iterations < 0:
+            raise ValueError("solver and ccd iterations must be >= 1 and noslip_iterations >= 0")
+        if not self.ccd_tolerance > 0:
+            raise ValueError(f"ccd_tolerance must be > 0, got {self.ccd_tolerance}")
 
 
 @dataclass
@@ -244,6 +255,10 @@ def build_spec(config: SceneConfig) -> mujoco.MjSpec:
     opt.iterations = solver.iterations
     opt.ls_iterations = solver.ls_iterations
     opt.noslip_iterations = solver.noslip_iterations
+    opt.ccd_iterations = solver.ccd_iterations
+    opt.ccd_tolerance = solver.ccd_tolerance
+    if not solver.multiccd:
+        opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_MULTICCD
     opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.visual.global_.offwidth = max(640, config.image_size)
     spec.visual.global_.offheight = max(480, config.image_size)

@@ -41,6 +41,7 @@ def test_shards_have_fixed_sizes_and_seeds():
     (dict(kind="ranking", examples=2, eps=(0.0,)), "eps"),
     (dict(kind="ranking", examples=2, candidates=1), "candidates"),
     (dict(transitions=5, policy_threads=0), "policy threads must be >= 1"),
+    (dict(transitions=5, timestep=0.0), "timestep must be > 0"),
 ])
 def test_bad_configs_are_named(kwargs, needle):
     with pytest.raises(ConfigError, match=needle):
@@ -121,6 +122,23 @@ def test_policy_threads_reach_the_runner_and_leave_the_data_unchanged(tmp_path, 
     assert seen == [1, 2]
     for key in arrays[0]:  # NaN actions (episode ends) compare equal here
         np.testing.assert_array_equal(arrays[0][key], arrays[1][key], err_msg=key)
+
+
+def test_timestep_reaches_the_worlds_with_each_phase_duration_kept(tmp_path):
+    """``timestep`` sets the physics step of the collection's worlds and scales the schedule:
+    the dataset records it, and a primitive still lasts 0.96 s (each phase to half a step)."""
+    from dataset.collect import simulator
+    from sim.env import Schedule
+
+    cfg = CollectConfig(transitions=4, worlds=2, timestep=0.003, preview_frames=0,
+                        out=str(tmp_path / "d"))
+    env, _ = simulator(cfg, "cpu", 1)
+    assert env.mj_model.opt.timestep == pytest.approx(0.003)
+    assert env.config.schedule == Schedule.at_timestep(0.003)
+    for n, n0 in zip(env.config.schedule.segments(), Schedule().segments(), strict=True):
+        assert abs(n * 0.003 - n0 * 0.002) <= 0.0015
+    run_collection(cfg, progress=False)
+    assert open_dataset(tmp_path / "d").manifest["config"]["timestep"] == 0.003
 
 
 def test_evaluation_set_keeps_goal_reaching_episodes(tmp_path):

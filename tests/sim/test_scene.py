@@ -11,20 +11,29 @@ def test_default_solver_is_the_measured_one():
     assert model.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
     assert (model.opt.impratio, model.opt.iterations, model.opt.ls_iterations,
             model.opt.noslip_iterations) == (1.0, 5, 5, 0)
+    default = mujoco.MjModel.from_xml_string("<mujoco/>").opt  # convex collisions: MuJoCo's
+    assert (model.opt.ccd_iterations, model.opt.ccd_tolerance) == (default.ccd_iterations,
+                                                                   default.ccd_tolerance)
+    assert not model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_MULTICCD
 
 
 def test_solver_options_reach_the_model():
     solver = SolverConfig(cone="elliptic", impratio=10.0, iterations=20, ls_iterations=21,
-                          noslip_iterations=4)
+                          noslip_iterations=4, ccd_iterations=12, ccd_tolerance=1e-4,
+                          multiccd=False)
     model, _ = build_model(SceneConfig(env="shapes", solver=solver))
     assert model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
     assert (model.opt.impratio, model.opt.iterations, model.opt.ls_iterations,
-            model.opt.noslip_iterations) == (10.0, 20, 21, 4)
+            model.opt.noslip_iterations, model.opt.ccd_iterations) == (10.0, 20, 21, 4, 12)
+    assert model.opt.ccd_tolerance == pytest.approx(1e-4)
+    assert model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_MULTICCD
 
 
 @pytest.mark.parametrize("kw, match", [(dict(cone="round"), "unknown cone"),
                                        (dict(iterations=0), "iterations"),
-                                       (dict(noslip_iterations=-1), "noslip")])
+                                       (dict(noslip_iterations=-1), "noslip"),
+                                       (dict(ccd_iterations=0), "ccd"),
+                                       (dict(ccd_tolerance=0.0), "ccd_tolerance")])
 def test_bad_solver_options_are_refused(kw, match):
     with pytest.raises(ValueError, match=match):
         SolverConfig(**kw)

@@ -44,9 +44,10 @@ export PYTHONPATH=/tmp/site:$PWD:${PYTHONPATH:-} PYTHONUNBUFFERED=1 FWM_PROGRESS
 trap 'log "stopped by SIGTERM"; copy_outputs; bundle; exit 143' TERM  # a call cut at its limit
 # (or by `timeout`) still brings back what the stage wrote so far
 DEADLINE=${DEADLINE:-560}; DEV=${DEV:-cuda}
-OVERRIDES=${OVERRIDES:-collect.worlds=8192 train.ensemble=5 train.epochs=15 train.lr=5e-4
-  train.precision=tf32 evaluate.episodes=256 evaluate.examples=200 evaluate.worlds=512
-  plan.episodes=20 plan.worlds=20 plan.compile=true plan.memory_budget=17179869184}
+OVERRIDES=${OVERRIDES:-collect.worlds=10240 collect.transitions=204800 train.ensemble=5
+  train.epochs=20 train.lr=5e-4 evaluate.episodes=64 evaluate.examples=200 evaluate.worlds=512
+  plan.episodes=20 plan.worlds=100 plan.failed_pick_radius=0.02
+  plan.memory_budget=17179869184}  # the preset (v2) trains in TF32, compiled
 OVERRIDES=${OVERRIDES//$'\n'/ }  # one line: bg pastes it into a bash -c script
 log() { echo "[$(date +%T)] $*" | tee -a "$OUT/session.log"; }
 step() { grep -a '^\[[0-9]/[0-9]\]\|^preset' $Q/pipeline.log 2>/dev/null | tail -1; }

@@ -73,7 +73,8 @@ def bench_env(config: EnvConfig, primitives: int, policy_steps: int = 0) -> dict
 def bench_policy(env: BatchedEnv, steps: int) -> dict:
     """Physics seconds of each of ``steps`` data-policy steps in ``env`` (the training tasks
     round robin, as collection assigns them; episodes restart as they end), waiting for the
-    device after each, and the contacts per world at the end."""
+    device after each: per step, the primitive and the resets of finished worlds, as
+    collection's ``physics`` stage counts them. Also the peak constraint and contact use."""
     tasks = tasks_for(env.config.env, "train")
     times: list[float] = []
 
@@ -88,10 +89,13 @@ def bench_policy(env: BatchedEnv, steps: int) -> dict:
 
     runner = EpisodeRunner.with_experts(env, tasks, "data", seed=0,
                                         task_of=np.arange(env.nworld) % len(tasks), timer=timer)
+    per_step = []
     for _ in range(steps):
+        first = len(times)
         runner.step()
-    sec = float(np.median(times))
-    return dict(steps=steps, seconds=times, seconds_per_primitive=sec,
+        per_step.append(sum(times[first:]))
+    sec = float(np.median(per_step))
+    return dict(steps=steps, seconds=per_step, seconds_per_primitive=sec,
                 primitives_per_s=env.nworld / sec,
                 world_steps_per_s=env.nworld * env.config.schedule.total / sec,
                 unstable=env.unstable_count, peak_usage=env.peak_usage())

@@ -361,6 +361,19 @@ def eval_negatives(n: int, seed: int = 0) -> torch.Tensor:
     return perm
 
 
+SAME_STATE_M = 0.001
+"""Two next states are the same state when every block lies within this distance [m] of its
+counterpart and the same blocks are in hand (:func:`same_states`)."""
+
+
+def same_states(positions: torch.Tensor, in_hand: torch.Tensor) -> torch.Tensor:
+    """``(n, n)`` bool: whether states ``i`` and ``j`` (block ``positions (n, K, 3)`` [m],
+    ``in_hand (n, K)``) are the same state. A failed pick leaves the state as it was, so in a
+    held-out episode consecutive failed picks share their next state."""
+    apart = (positions[:, None] - positions[None]).norm(dim=-1).amax(-1)
+    return (apart <= SAME_STATE_M) & (in_hand[:, None] == in_hand[None]).all(-1)
+
+
 @torch.no_grad()
 def evaluate_transitions(ens: VectorizedEnsemble, frames: Frames, idx: torch.Tensor,
                          cfg: TrainConfig, heads: bool) -> list[dict[str, float]]:
@@ -371,8 +384,10 @@ def evaluate_transitions(ens: VectorizedEnsemble, frames: Frames, idx: torch.Ten
     not simply its neighbour, which in episode order is nearly the same state). The one-step
     ranking
     ranks the true next latent among the chunk's next latents by squared Euclidean distance to
-    the prediction (ties count against it). With ``heads`` also the position RMSE [cm] and the
-    in-hand accuracy over both frames of every transition.
+    the prediction (ties count against it); candidates that are the true next state itself
+    (:func:`same_states`: e.g. the next state of a failed pick right before a failed pick)
+    are left out, since no model can rank a state above itself. With ``heads`` also the
+    position RMSE [cm] and the in-hand accuracy over both frames of every transition.
     """
     dtype = next(ens.parameters()).dtype
     was_training = ens.training
@@ -392,7 +407,8 @@ def evaluate_transitions(ens: VectorizedEnsemble, frames: Frames, idx: torch.Ten
         d = torch.cdist(z_pred.flatten(-2), z_next.flatten(-2),
                         compute_mode="donot_use_mm_for_euclid_dist").pow(2)  # (M, n, n)
         own = d.diagonal(dim1=-2, dim2=-1)
-        ranks = (d <= own[..., None]).sum(-1).double()  # 1 + others at most as far
+        same = same_states(tb.next_positions[0], tb.next_in_hand[0])  # members share chunks
+        ranks = 1 + ((d <= own[..., None]) & ~same).sum(-1).double()  # 1 + others as near
         vals = {"loss": loss * n, **{k: v * n for k, v in terms.items()},
                 "hits_at_1": (ranks == 1).double().sum(-1), "mrr": (1.0 / ranks).sum(-1)}
         if heads:

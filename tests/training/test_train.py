@@ -27,10 +27,12 @@ from training.train import (
     TrainConfig,
     dataset_episode_of_transition,
     eval_negatives,
+    evaluate_transitions,
     member_seed,
     resolve_model_config,
     resume_config,
     run_identity,
+    same_states,
     split_groups,
     split_transitions,
     train,
@@ -317,6 +319,36 @@ def test_held_out_episodes_and_groups(train_set):
     assert len(split_transitions(ep, 0.0, seed=0)[1]) == 0
     assert split_groups(20, 3) == [list(range(0, 7)), list(range(7, 14)), list(range(14, 20))]
     assert split_groups(2, 5) == [[0], [1]]
+
+
+def test_same_states_are_blocks_within_a_millimetre_with_the_same_hand():
+    pos = torch.zeros(4, 2, 3)
+    pos[1, 0, 0] = 0.0008  # 0.8 mm: the same state
+    pos[2, 1, 1] = 0.002  # 2 mm: another state
+    held = torch.zeros(4, 2, dtype=torch.bool)
+    held[3, 0] = True  # same place, but a block in hand
+    same = same_states(pos, held)
+    assert same.diagonal().all()
+    assert same[0, 1] and same[1, 0] and not same[0, 2] and not same[0, 3]
+
+
+def test_held_out_ranking_leaves_out_candidates_that_are_the_true_next_state(train_set,
+                                                                           small_config):
+    """Every transition doubled within one chunk: each then has a candidate with its own next
+    state, which no model can rank below itself. Hits@1 stays as it was (before
+    :func:`same_states`, that tie made every transition a miss); MRR falls, since every other
+    state is now there twice."""
+    ds = open_dataset(train_set)
+    frames = ds.load_frames()
+    idx = torch.arange(16)
+    ens = VectorizedEnsemble(small_config, [0, 1]).eval()
+    cfg = TrainConfig(data=str(train_set), eval_batch=256)
+    once = evaluate_transitions(ens, frames, idx, cfg, heads=False)
+    twice = evaluate_transitions(ens, frames, torch.cat([idx, idx]), cfg, heads=False)
+    for a, b in zip(once, twice, strict=True):
+        assert b["hits_at_1"] == pytest.approx(a["hits_at_1"])
+        assert b["mrr"] <= a["mrr"]
+    assert max(a["hits_at_1"] for a in once) > 0
 
 
 def test_held_out_negatives_are_a_fixed_derangement_not_the_neighbour():

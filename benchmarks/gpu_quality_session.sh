@@ -117,8 +117,7 @@ for stage in "$@"; do
     ccd)  # issue 10: is Shapes collection's physics the prisms' GJK/EPA (35 iterations)?
       python benchmarks/solver_sweep.py --device $DEV --variants ${CCD_VARIANTS:-fast ccd16 ccd10} \
         --speed-env shapes --nworld ${CCD_WORLDS:-4096} --primitives 2 --policy-steps 5 \
-        --slip-worlds 0 --tasks $(python -c "from sim.tasks import tasks_for; print(' '.join(
-          f'shapes:{t.name}' for s in ('train', 'zero_shot') for t in tasks_for('shapes', s)))") \
+        --slip-worlds 0 --tasks shapes \
         --episodes ${EPISODES:-100} --out "$OUT/solver_sweep_shapes_ccd.json" 2>&1 \
         | grep --line-buffered -v '^Module \|Warning' | tee -a "$OUT/session.log" ;;
     pipeline-bg)

@@ -2,7 +2,8 @@
 
 Makes ranking examples exactly as ``fwm collect --ranking`` does (:mod:`dataset.ranking`:
 optimal correct sequences, every action perturbed, copies that reach the goal drawn again),
-replays the correct sequences and every kept copy once more, and measures each copy's final
+replays the correct sequences and every kept copy once more
+(:func:`dataset.ranking.simulate`), and measures each copy's final
 block positions against the correct final state: the largest block displacement per copy and,
 per example, that of its *nearest* copy (the hardest negative, which decides Hits@1). A model
 whose predicted positions are off by more than the nearest copy's displacement cannot rank that
@@ -23,33 +24,7 @@ import numpy as np
 
 from dataset.collect import simulator
 from dataset.jobs import CollectConfig, ShardJob, StageTimer, shard_runner
-from dataset.ranking import CorrectSequence, correct_sequences, failing_copies, replay_env
-from sim.runner import EpisodeRunner, ReplayPolicy, policy_groups
-
-
-def final_positions(base: EpisodeRunner, seqs: list[CorrectSequence],
-                    worlds: list[tuple[int, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
-    """Replay ``worlds[w] = (sequence, actions)`` from that sequence's start (as
-    :func:`dataset.ranking.simulate`); returns each world's block positions (n, nobj, 3) after
-    its last action and whether the goal held there."""
-    n = len(worlds)
-    env = replay_env(base.env, n)
-    lengths = np.array([len(xy) for _, xy in worlds])
-    actions = np.zeros((n, lengths.max(), 2))
-    for w, (_, xy) in enumerate(worlds):
-        actions[w, :len(xy)], actions[w, len(xy):] = xy, xy[-1]
-    task_of = np.array([seqs[s].task for s, _ in worlds])
-    groups = policy_groups(task_of, len(base.tasks))
-    replay = EpisodeRunner(env, base.tasks, [ReplayPolicy(actions[g.worlds]) for g in groups],
-                           task_of=task_of, groups=groups, episodes=n, fixed_length=True)
-    replay.max_actions = lengths
-    replay.reset(block_qpos=np.stack([seqs[s].start_qpos for s, _ in worlds]))
-    final, goal = np.zeros((n, env.nobj, 3)), np.zeros(n, bool)
-    while replay.active.any():
-        report = replay.step()
-        final[report.done] = env.object_poses()[0][report.done]
-        goal[report.done] = report.goal[report.done]
-    return final, goal
+from dataset.ranking import correct_sequences, failing_copies, replay_env, simulate
 
 
 def gap_rows(eps: tuple[float, ...], keys: list[tuple[int, int, int]], copies: np.ndarray,
@@ -101,7 +76,7 @@ def main() -> None:
                           stats)
     keys = sorted(kept)
     worlds = [(s, q.xy) for s, q in enumerate(seqs)] + [(k[0], kept[k]) for k in keys]
-    final, goal = final_positions(runner, seqs, worlds)
+    goal, _, final = simulate(replay_env(env, len(worlds)), runner, seqs, worlds)
     rows = gap_rows(cfg.eps, keys, final[len(seqs):], final[:len(seqs)])
     print(f"{args.env}/{args.split}: {len(seqs)} correct sequences (replayed to the goal: "
           f"{goal[:len(seqs)].mean():.0%}), {len(keys)} failing copies (replayed to the goal: "

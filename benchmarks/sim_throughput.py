@@ -31,13 +31,13 @@ import json
 import os
 import platform
 import time
-from contextlib import contextmanager
 
 import mujoco
 import numpy as np
 import warp as wp
 from mujoco import rollout
 
+from dataset.jobs import StageTimer
 from sim.env import BatchedEnv, EnvConfig
 from sim.physics import default_threads
 from sim.runner import EpisodeRunner
@@ -72,28 +72,18 @@ def bench_env(config: EnvConfig, primitives: int, policy_steps: int = 0) -> dict
 
 def bench_policy(env: BatchedEnv, steps: int) -> dict:
     """Physics seconds of each of ``steps`` data-policy steps in ``env`` (the training tasks
-    round robin, as collection assigns them; episodes restart as they end), waiting for the
-    device after each: per step, the primitive and the resets of finished worlds, as
-    collection's ``physics`` stage counts them. Also the peak constraint and contact use."""
+    round robin, as collection assigns them; episodes restart as they end), timed by
+    collection's own :class:`dataset.jobs.StageTimer`: per step, the primitive and the resets
+    of finished worlds, waiting for the device. Also the peak constraint and contact use."""
     tasks = tasks_for(env.config.env, "train")
-    times: list[float] = []
-
-    @contextmanager
-    def timer(stage: str):
-        start = time.perf_counter()
-        yield
-        if stage == "physics":
-            if env.backend == "warp":
-                wp.synchronize_device(env.device)
-            times.append(time.perf_counter() - start)
-
+    timer = StageTimer(env.device if env.backend == "warp" else None)
     runner = EpisodeRunner.with_experts(env, tasks, "data", seed=0,
                                         task_of=np.arange(env.nworld) % len(tasks), timer=timer)
     per_step = []
     for _ in range(steps):
-        first = len(times)
+        before = timer.seconds["physics"]
         runner.step()
-        per_step.append(sum(times[first:]))
+        per_step.append(timer.seconds["physics"] - before)
     sec = float(np.median(per_step))
     return dict(steps=steps, seconds=per_step, seconds_per_primitive=sec,
                 primitives_per_s=env.nworld / sec,

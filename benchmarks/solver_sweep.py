@@ -179,6 +179,20 @@ def by_env(tasks: list[str]) -> dict[str, list[str]]:
     return groups
 
 
+def expand_tasks(names: list[str]) -> list[str]:
+    """``env:task`` names: an env name stands for all its tasks (both splits), ``all`` for
+    those of both envs."""
+    out = []
+    for text in names:
+        if ":" in text:
+            out.append(text)
+            continue
+        for env in ("cubes", "shapes") if text == "all" else (text,):
+            out += [f"{env}:{t.name}" for split in ("train", "zero_shot")
+                    for t in tasks_for(env, split)]
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cpu")
@@ -193,15 +207,14 @@ def main() -> None:
                         "(sim_throughput.py --policy-steps)")
     p.add_argument("--slip-worlds", type=int, default=256, help="0: skip the slip test")
     p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS),
-                   help="env:task ..., or 'all' (the 21 tasks of both envs and splits)")
+                   help="env:task ..., an env (all its tasks, both splits), or 'all' (the 21 "
+                   "tasks of both envs)")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="solver_sweep.json")
     args = p.parse_args()
     wp.config.log_level = wp.LOG_WARNING
-    if args.tasks == ["all"]:
-        args.tasks = [f"{e}:{t.name}" for e in ("cubes", "shapes")
-                      for split in ("train", "zero_shot") for t in tasks_for(e, split)]
+    args.tasks = expand_tasks(args.tasks)
     rows = []
 
     def save() -> None:  # after every env, so a run cut short keeps what it measured

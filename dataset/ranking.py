@@ -138,11 +138,12 @@ def replay_env(like: BatchedEnv, nworld: int) -> BatchedEnv:
 
 
 def simulate(env: BatchedEnv, base: EpisodeRunner, seqs: list[CorrectSequence],
-             worlds: list[tuple[int, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+             worlds: list[tuple[int, np.ndarray]],
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Play ``worlds[w] = (sequence index, actions (T_w, 2))`` in world ``w`` of ``env`` (one
     entry per world) from that sequence's start state; each world stops after its own last
-    action. Returns per world whether the goal held after its last action and whether it went
-    unstable."""
+    action. Returns per world whether the goal held after its last action, whether it went
+    unstable, and its block positions (nworld, nobj, 3) there."""
     n = env.nworld
     lengths = np.array([len(xy) for _, xy in worlds])
     actions = np.zeros((n, lengths.max(), 2))
@@ -156,12 +157,15 @@ def simulate(env: BatchedEnv, base: EpisodeRunner, seqs: list[CorrectSequence],
     replay.max_actions = lengths  # each world's episode is its own sequence
     replay.reset(block_qpos=np.stack([seqs[s].start_qpos for s, _ in worlds]))
     goal, unstable = np.zeros(n, bool), np.zeros(n, bool)
+    final = np.zeros((n, env.nobj, 3))
     while replay.active.any():
         active = replay.active.copy()
         report = replay.step()
         unstable |= report.unstable & active
         goal[report.done] = report.goal[report.done]
-    return goal, unstable
+        if report.done.any():
+            final[report.done] = env.object_poses()[0][report.done]
+    return goal, unstable, final
 
 
 def keep_failures(draws: list[Key], goal: np.ndarray, unstable: np.ndarray,
@@ -197,7 +201,7 @@ def failing_copies(cfg: CollectConfig, runner: EpisodeRunner, seqs: list[Correct
         xys = [perturb(seqs[s].xy, cfg.eps[e], rng) for s, e, _ in draws]
         copies = [(k[0], xy) for k, xy in zip(draws, xys, strict=True)]
         worlds = (correct if rnd == 0 else []) + copies
-        goal, unstable = simulate(env, runner, seqs, worlds)
+        goal, unstable, _ = simulate(env, runner, seqs, worlds)
         stats["primitives"] += env.nworld * max(len(xy) for _, xy in worlds)
         if rnd == 0:
             lost = set(np.flatnonzero(~goal[:len(seqs)] | unstable[:len(seqs)]).tolist())

@@ -123,8 +123,9 @@ def test_copies_are_redrawn_until_they_miss_the_goal():
     assert sorted(kept) == [(0, 0, c) for c in range(1, 5)]
     assert stats["eps_0.02_redrawn_reached_goal"] > 0 and stats["correct_not_reproduced"] == 0
     worlds = [(0, seqs[0].xy)] + [(0, xy) for xy in kept.values()]
-    goal, unstable = simulate(replay_env(env, len(worlds)), runner, seqs, worlds)
+    goal, unstable, final = simulate(replay_env(env, len(worlds)), runner, seqs, worlds)
     assert goal.tolist() == [True, False, False, False, False] and not unstable.any()
+    np.testing.assert_allclose(final[0], seqs[0].goal["positions"][0], atol=1e-3)
     for xy in kept.values():
         moved = np.linalg.norm(xy - seqs[0].xy, axis=-1)
         assert (moved > 0).all() and (moved <= 0.02).all()

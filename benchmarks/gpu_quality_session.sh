@@ -24,16 +24,18 @@
 #                 (default 4,096 and 8,192) worlds, plain MuJoCo (all CPU threads) beside it at
 #                 4,096, in the last stage's kernel cache if any; POLICY_STEPS=K adds K
 #                 data-policy steps per env, their physics timed alone (collection's primitives)
-#   ccd           Shapes convex-collision variants $CCD_VARIANTS (default fast ccd16 ccd10):
-#                 physics of table picks and of 5 data-policy steps at 4,096 worlds, and the
-#                 optimal expert on the 16 Shapes tasks x $EPISODES (solver_sweep.py), alone
+#   ccd-speed     Shapes convex-collision variants $CCD_VARIANTS (default fast ccd16 ccd10):
+#                 physics of table picks and of 5 data-policy steps at 4,096 worlds
+#                 (solver_sweep.py), alone
+#   ccd-experts-bg  the same variants' optimal expert on the 16 Shapes tasks x $EPISODES, in
+#                 the background (correctness only: it may share the GPU)
 #   pipeline-bg   fwm pipeline --preset cubes-paper (+ $OVERRIDES) in the background
 #   wait-collect  wait until the pipeline's collect step has finished
 #   experts-bg    optimal expert, 21 tasks x $EPISODES episodes, on MJWarp (solver_sweep.py;
 #                 $EXPERT_VARIANTS, default fast, e.g. "fast dt3"), in the background (its
 #                 correctness, not its speed, is measured: it may share the GPU)
 #   oracle        oracle closed loop, 5 Cubes tasks x $ORACLE_EPISODES episodes
-#   wait          wait for the pipeline (and experts-bg, if started) until they end or the call
+#   wait          wait for the pipeline (and the -bg experts, if started) until they end or the call
 #                 has run $DEADLINE s
 # Progress is timestamped in session.log; the pipeline's log and small outputs are copied beside
 # it after every stage and come back as $OUT/results.tgz (benchmarks/gpu_out.sh). The pipeline
@@ -62,8 +64,8 @@ running() { [ -f "$Q/$1.log" ] && [ ! -f "$Q/$1.done" ]; }
 
 copy_outputs() {  # small files only: logs, configs, summaries, metrics, the report
   cp $Q/pipeline.log "$OUT/pipeline.log" 2>/dev/null
-  grep -av '^Module ' $Q/experts.log >"$OUT/experts.log" 2>/dev/null
-  cp $Q/expert_all_tasks.json "$OUT/" 2>/dev/null; [ -d $Q/run ] || return 0
+  for n in experts ccd_experts; do grep -av '^Module ' $Q/$n.log >"$OUT/$n.log" 2>/dev/null; done
+  cp $Q/expert_all_tasks.json $Q/ccd_experts.json "$OUT/" 2>/dev/null; [ -d $Q/run ] || return 0
   (cd $Q/run && find . -name '*.json' -size -2M -o -name '*.md' -o -name '*.html' \
      -o -name '*.png' -size -3M -o -name 'events.out.tfevents*' -size -4M \
      | grep -v '/shards/\|/checkpoints/' | tar -cf - -T - 2>/dev/null) | (mkdir -p "$OUT/run" \
@@ -114,12 +116,15 @@ for stage in "$@"; do
             --out "$OUT/sim_throughput_$e.json" ) 2>&1 | grep --line-buffered -v '^Module ' \
           | tee -a "$OUT/session.log"
       done ;;
-    ccd)  # issue 10: is Shapes collection's physics the prisms' GJK/EPA (35 iterations)?
+    ccd-speed)  # issue 10: is Shapes collection's physics the prisms' GJK/EPA (35 iterations)?
       python benchmarks/solver_sweep.py --device $DEV --variants ${CCD_VARIANTS:-fast ccd16 ccd10} \
         --speed-env shapes --nworld ${CCD_WORLDS:-4096} --primitives 2 --policy-steps 5 \
-        --slip-worlds 0 --tasks shapes \
-        --episodes ${EPISODES:-100} --out "$OUT/solver_sweep_shapes_ccd.json" 2>&1 \
+        --slip-worlds 0 --tasks --out "$OUT/solver_sweep_shapes_ccd_speed.json" 2>&1 \
         | grep --line-buffered -v '^Module \|Warning' | tee -a "$OUT/session.log" ;;
+    ccd-experts-bg)
+      bg ccd_experts "python benchmarks/solver_sweep.py --device $DEV \
+        --variants ${CCD_VARIANTS:-fast ccd16 ccd10} --nworld --slip-worlds 0 --tasks shapes \
+        --episodes ${EPISODES:-100} --out $Q/ccd_experts.json" ;;
     pipeline-bg)
       bg pipeline "python -m fwm pipeline --preset cubes-paper --device $DEV --out $Q/run \
         $OVERRIDES" ;;
@@ -139,8 +144,10 @@ for stage in "$@"; do
         | tail -5 | tee -a "$OUT/session.log"
       cp $Q/oracle/summary.json "$OUT/oracle_cubes_summary.json" ;;
     wait)
-      while { running pipeline || running experts; } && [ $SECONDS -lt $DEADLINE ]; do
-        sleep 15; log "$(step) | $(last $Q/pipeline.log) | experts: $(last $Q/experts.log)"
+      while { running pipeline || running experts || running ccd_experts; } \
+          && [ $SECONDS -lt $DEADLINE ]; do
+        sleep 15; log "$(step) | $(last $Q/pipeline.log) | experts: $(last $Q/experts.log)\
+ | ccd experts: $(last $Q/ccd_experts.log)"
       done ;;
     *) log "unknown stage $stage"; exit 2 ;;
   esac

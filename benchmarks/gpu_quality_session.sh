@@ -35,6 +35,10 @@
 #                 $EXPERT_VARIANTS, default fast, e.g. "fast dt3"), in the background (its
 #                 correctness, not its speed, is measured: it may share the GPU)
 #   oracle        oracle closed loop, 5 Cubes tasks x $ORACLE_EPISODES episodes
+#   delta         issue 13's δ grid search on the pipeline's ensemble: closed-loop stack4,
+#                 $DELTA_EPISODES (default 20) episodes per δ of $DELTAS (default 0.05 0.5 1.5;
+#                 the pipeline's plan step gives 0.175), failed-pick memory 0.02 m, one process
+#                 per δ side by side (success rates only: they share the GPU)
 #   wait          wait for the pipeline (and the -bg experts, if started) until they end or the call
 #                 has run $DEADLINE s
 # Progress is timestamped in session.log; the pipeline's log and small outputs are copied beside
@@ -143,6 +147,14 @@ for stage in "$@"; do
         | grep --line-buffered -v 'it/s\]$' \
         | tail -5 | tee -a "$OUT/session.log"
       cp $Q/oracle/summary.json "$OUT/oracle_cubes_summary.json" ;;
+    delta)
+      for d in ${DELTAS:-0.05 0.5 1.5}; do
+        python benchmarks/plan_delta_sweep.py $Q/run/model --task stack4 --deltas $d \
+          --episodes ${DELTA_EPISODES:-20} --worlds ${DELTA_EPISODES:-20} \
+          --failed-pick-radius 0.02 --device $DEV --out "$OUT/delta_sweep_$d.json" \
+          --runs $Q/delta_runs >"$Q/delta_$d.log" 2>&1 &
+      done
+      wait; for d in ${DELTAS:-0.05 0.5 1.5}; do last $Q/delta_$d.log; done | tee -a "$OUT/session.log" ;;
     wait)
       while { running pipeline || running experts || running ccd_experts; } \
           && [ $SECONDS -lt $DEADLINE ]; do

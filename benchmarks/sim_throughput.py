@@ -31,6 +31,7 @@ import json
 import os
 import platform
 import time
+from collections.abc import Sequence
 
 import mujoco
 import numpy as np
@@ -44,23 +45,28 @@ from sim.runner import EpisodeRunner
 from sim.tasks import tasks_for
 
 
-def bench_env(config: EnvConfig, primitives: int, policy_steps: int = 0) -> dict:
-    """Time ``primitives`` pick primitives in the worlds of ``config`` (after a warm-up
-    primitive that compiles kernels and captures the CUDA graph, timed as ``warmup_s``), then
-    ``policy_steps`` data-policy steps (:func:`bench_policy`)."""
+def bench_env(config: EnvConfig, primitives: int, policy_steps: int = 0,
+              objects: Sequence[int] | None = None) -> dict:
+    """Time ``primitives`` primitives in the worlds of ``config`` at the blocks ``objects`` in
+    turn (default all, in order): a pick at the first (a warm-up that compiles kernels and
+    captures the CUDA graph, timed as ``warmup_s``), then alternately a place at the next and
+    a pick. Then ``policy_steps`` data-policy steps (:func:`bench_policy`)."""
     env = BatchedEnv(config)
+    order = list(objects) if objects else list(range(env.nobj))
+    if not all(0 <= i < env.nobj for i in order):
+        raise SystemExit(f"--objects must lie in 0..{env.nobj - 1}, got {order}")
     t0 = time.perf_counter()
-    env.step(env.object_poses()[0][:, 0, :2])
+    env.step(env.object_poses()[0][:, order[0], :2])
     warmup = time.perf_counter() - t0
     times = []
     for k in range(primitives):
-        xy = env.object_poses()[0][:, (k + 1) % env.nobj, :2]
+        xy = env.object_poses()[0][:, order[(k + 1) % len(order)], :2]
         t0 = time.perf_counter()
         env.step(xy)
         times.append(time.perf_counter() - t0)
     steps, nworld = env.config.schedule.total, env.nworld
     sec = float(np.median(times))
-    out = dict(nworld=nworld, warmup_s=warmup, seconds_per_primitive=sec,
+    out = dict(nworld=nworld, objects=order, warmup_s=warmup, seconds_per_primitive=sec,
                primitives_per_s=nworld / sec, world_steps_per_s=nworld * steps / sec,
                physics_steps_per_primitive=steps, unstable=env.unstable_count)
     if env.backend == "mujoco":
@@ -91,13 +97,15 @@ def bench_policy(env: BatchedEnv, steps: int) -> dict:
                 unstable=env.unstable_count, peak_usage=env.peak_usage())
 
 
-def bench_rollout(env_name: str, nworld: int, primitives: int, threads: int) -> dict:
-    """The same scene and control sequence in bare ``mujoco.rollout`` on ``threads`` threads."""
+def bench_rollout(env_name: str, nworld: int, primitives: int, threads: int,
+                  block: int = 0) -> dict:
+    """The same scene and control sequence (the pick at ``block``) in bare ``mujoco.rollout``
+    on ``threads`` threads."""
     env = BatchedEnv(EnvConfig(env=env_name, nworld=1, device="cpu", seed=0, backend="mujoco"))
     pos, _ = env.object_poses()
     qpos0 = env.world_qpos()[0]
     env.start_recording()
-    env.step(pos[:, 0, :2])
+    env.step(pos[:, block, :2])
     env.stop_recording()
     model = env.mj_model
     nstep = env.config.schedule.total
@@ -140,6 +148,9 @@ def main() -> None:
     parser.add_argument("--env", default="cubes", choices=["cubes", "shapes"])
     parser.add_argument("--nworld", type=int, nargs="+", default=[1, 4, 16])
     parser.add_argument("--primitives", type=int, default=3)
+    parser.add_argument("--objects", type=int, nargs="+", default=None,
+                        help="the blocks the primitives go to, in turn (default all in order; "
+                             "Shapes' roofs, its only meshes, are 6 and 7: e.g. 6 0 7)")
     parser.add_argument("--policy-steps", type=int, default=0,
                         help="then this many data-policy steps per env column (their physics "
                              "timed alone)")
@@ -162,7 +173,7 @@ def main() -> None:
         if "mjwarp" in args.columns:
             row["mjwarp"] = bench_env(EnvConfig(env=args.env, nworld=n, device=args.device,
                                                 backend="warp"),
-                                      args.primitives, args.policy_steps)
+                                      args.primitives, args.policy_steps, args.objects)
             _print_env(f"MJWarp({args.device})", n, row["mjwarp"])
             _write(args.out, info)
         if n > args.mujoco_max_nworld:
@@ -171,10 +182,11 @@ def main() -> None:
             row["mujoco_backend"] = bench_env(
                 EnvConfig(env=args.env, nworld=n, device="cpu", backend="mujoco",
                           threads=threads),
-                args.primitives, args.policy_steps)
+                args.primitives, args.policy_steps, args.objects)
             _print_env(f"mujoco backend (x{threads})", n, row["mujoco_backend"])
         if "mujoco" in args.columns:
-            row["mujoco"] = bench_rollout(args.env, n, args.primitives, threads)
+            row["mujoco"] = bench_rollout(args.env, n, args.primitives, threads,
+                                          (args.objects or [0])[0])
             print(_line(f"MuJoCo rollout (x{threads})", n, row["mujoco"]), flush=True)
         if "mjwarp" in row and len(row) > 1:
             base = row.get("mujoco_backend", row.get("mujoco"))

@@ -3,7 +3,7 @@ policy's cluttered ones (issue 10: why Shapes collection's physics is 8x slower 
 its table-pick benchmark, while Cubes' is not).
 
 For each ``--env``, ``--table`` primitives at blocks lying apart, then ``--policy-steps`` steps
-of the data policy (collection's, through :class:`sim.runner.EpisodeRunner`), in ``--nworld``
+of the data policy (collection's: ``sim_throughput.data_policy_runner``), in ``--nworld``
 MJWarp worlds. Every physics step records the Newton iterations of each world
 (``solver_niter``) and its constraint rows (``nefc``): a GPU launch loop runs until the last
 world has converged, so it pays the *maximum* over worlds, the CPU about the mean. At the end
@@ -27,11 +27,10 @@ from collections.abc import Iterator
 import mujoco
 import numpy as np
 import warp as wp
+from sim_throughput import data_policy_runner  # this folder's script, on sys.path when run
 
 import sim.physics
 from sim.env import BatchedEnv, EnvConfig
-from sim.runner import EpisodeRunner
-from sim.tasks import tasks_for
 
 GEOM_NAMES = {int(getattr(mujoco.mjtGeom, n)): n.removeprefix("mjGEOM_").lower()
               for n in dir(mujoco.mjtGeom) if n.startswith("mjGEOM_")}
@@ -89,9 +88,7 @@ def probe(env_name: str, args: argparse.Namespace) -> list[dict]:
             env.step(env.object_poses()[0][:, k % env.nobj, :2])
         out.append(summarise(env, f"table {k + 1}", rows))
         print_row(env_name, out[-1])
-    tasks = tasks_for(env_name, "train")
-    runner = EpisodeRunner.with_experts(env, tasks, "data", seed=args.seed,
-                                        task_of=np.arange(env.nworld) % len(tasks))
+    runner = data_policy_runner(env, seed=args.seed)
     for k in range(args.policy_steps):
         rows = []
         with per_step(env, rows):

@@ -24,7 +24,7 @@
 #                 (default 4,096 and 8,192) worlds, plain MuJoCo (all CPU threads) beside it at
 #                 4,096, in the last stage's kernel cache if any; POLICY_STEPS=K adds K
 #                 data-policy steps per env, their physics timed alone (collection's primitives);
-#                 PICK_OBJECTS="6 0 7": the table primitives at those blocks (Shapes' roofs)
+#                 PICK_OBJECTS="6 0 7": the table primitives at those blocks (Shapes' prisms)
 #   ccd-speed     Shapes convex-collision variants $CCD_VARIANTS (default fast ccd16 ccd10):
 #                 physics of table picks and of 5 data-policy steps at 4,096 worlds
 #                 (solver_sweep.py), alone

@@ -39,6 +39,7 @@ import warp as wp
 from mujoco import rollout
 
 from dataset.jobs import StageTimer
+from sim.blocks import BLOCK_SETS
 from sim.env import BatchedEnv, EnvConfig
 from sim.physics import default_threads
 from sim.runner import EpisodeRunner
@@ -53,8 +54,6 @@ def bench_env(config: EnvConfig, primitives: int, policy_steps: int = 0,
     a pick. Then ``policy_steps`` data-policy steps (:func:`bench_policy`)."""
     env = BatchedEnv(config)
     order = list(objects) if objects else list(range(env.nobj))
-    if not all(0 <= i < env.nobj for i in order):
-        raise SystemExit(f"--objects must lie in 0..{env.nobj - 1}, got {order}")
     t0 = time.perf_counter()
     env.step(env.object_poses()[0][:, order[0], :2])
     warmup = time.perf_counter() - t0
@@ -76,15 +75,21 @@ def bench_env(config: EnvConfig, primitives: int, policy_steps: int = 0,
     return out
 
 
+def data_policy_runner(env: BatchedEnv, seed: int, timer: StageTimer | None = None
+                       ) -> EpisodeRunner:
+    """Collection's data policy in ``env``: the training tasks round robin over the worlds."""
+    tasks = tasks_for(env.config.env, "train")
+    return EpisodeRunner.with_experts(env, tasks, "data", seed=seed,
+                                      task_of=np.arange(env.nworld) % len(tasks), timer=timer)
+
+
 def bench_policy(env: BatchedEnv, steps: int) -> dict:
     """Physics seconds of each of ``steps`` data-policy steps in ``env`` (the training tasks
     round robin, as collection assigns them; episodes restart as they end), timed by
     collection's own :class:`dataset.jobs.StageTimer`: per step, the primitive and the resets
     of finished worlds, waiting for the device. Also the peak constraint and contact use."""
-    tasks = tasks_for(env.config.env, "train")
     timer = StageTimer(env.device if env.backend == "warp" else None)
-    runner = EpisodeRunner.with_experts(env, tasks, "data", seed=0,
-                                        task_of=np.arange(env.nworld) % len(tasks), timer=timer)
+    runner = data_policy_runner(env, seed=0, timer=timer)
     per_step = []
     for _ in range(steps):
         before = timer.seconds["physics"]
@@ -150,7 +155,7 @@ def main() -> None:
     parser.add_argument("--primitives", type=int, default=3)
     parser.add_argument("--objects", type=int, nargs="+", default=None,
                         help="the blocks the primitives go to, in turn (default all in order; "
-                             "Shapes' roofs, its only meshes, are 6 and 7: e.g. 6 0 7)")
+                             "Shapes' prisms, its only meshes, are 6 and 7: e.g. 6 0 7)")
     parser.add_argument("--policy-steps", type=int, default=0,
                         help="then this many data-policy steps per env column (their physics "
                              "timed alone)")
@@ -162,6 +167,9 @@ def main() -> None:
                         help="skip the plain-MuJoCo columns above this nworld")
     parser.add_argument("--out", default="sim_throughput.json")
     args = parser.parse_args()
+    nobj = len(BLOCK_SETS[args.env])
+    if args.objects and not all(0 <= i < nobj for i in args.objects):
+        parser.error(f"--objects must lie in 0..{nobj - 1} for {args.env}, got {args.objects}")
     wp.config.log_level = wp.LOG_WARNING
     threads = args.threads or default_threads()
     info = dict(env=args.env, device=args.device, gpu=wp.get_device(args.device).name,

@@ -23,7 +23,10 @@ Success = the task's goal predicate holds after the step **and** every block is 
 (linear speed below :data:`REST_LINEAR`, angular below :data:`REST_ANGULAR`, measured after
 the primitive's settle phase). A record also holds the blocks' final centres
 (``final_positions``) and which one the hand holds (``final_held``). Every other ending is a
-failure with a reason: ``not_at_rest``, ``unstable``, ``ik_failed`` or ``budget``.
+failure with a reason: ``not_at_rest``, ``unstable``, ``ik_failed``, ``out_of_reach`` or
+``budget``. ``out_of_reach``: after a step, some block kind has fewer blocks within reach
+(:func:`within_reach`) than the task has parts of that kind, so no action of the grid can
+finish the structure; the episode ends there instead of spending the rest of its budget.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ import torch
 from planning.oracle import OracleModel, OracleObservation
 from planning.search import Decision, Goal, SearchConfig, decide, encode_goal
 from sim.env import BatchedEnv
-from sim.observation import FactoredObserver
+from sim.observation import FactoredObserver, workspace_flags
 from sim.runner import EpisodeRunner, PolicyGroup, StepReport, WorldView
 from sim.tasks import Task
 
@@ -49,7 +52,13 @@ REST_LINEAR = 0.02
 """Blocks are at rest below this linear speed [m/s] ..."""
 REST_ANGULAR = 0.5
 """... and this angular speed [rad/s]."""
-REASONS = ("success", "not_at_rest", "unstable", "ik_failed", "budget", "no_goal")
+REACH_MARGIN = 0.03
+"""A block whose centre lies further than this outside the workspace in x or y [m] cannot be
+picked: the action grid ends at the workspace's edge. Measured with plain MuJoCo (a pick at
+the edge, a cube beyond it): held up to 2.0–2.5 cm past the edge when aligned, never at
+3.0 cm, and never from 2.5 cm when turned 45°."""
+REASONS = ("success", "not_at_rest", "unstable", "ik_failed", "out_of_reach", "budget",
+           "no_goal")
 """How an episode ended (``no_goal``: the expert twin failed, the world was not planned)."""
 
 Decider = Callable[[Any, Goal, torch.Tensor, SearchConfig, torch.Tensor | None], Decision]
@@ -64,6 +73,24 @@ def blocks_at_rest(env: BatchedEnv) -> np.ndarray:
     v = env.qvel[:, dof].double()  # (nworld, nobj, 6): linear then angular
     lin, ang = v[..., :3].norm(dim=-1), v[..., 3:].norm(dim=-1)
     return ((lin < REST_LINEAR) & (ang < REST_ANGULAR)).all(-1).cpu().numpy()
+
+
+def within_reach(pos: np.ndarray, held: np.ndarray) -> np.ndarray:
+    """(nworld, nobj) bool: the block is in the hand (``held``), or its centre (``pos``,
+    (nworld, nobj, 3)) is on or above the table top and within :data:`REACH_MARGIN` of the
+    workspace in x and y."""
+    inside = workspace_flags(torch.as_tensor(pos), margin=REACH_MARGIN).numpy()
+    return inside | np.asarray(held, bool)
+
+
+def buildable(task: Task, kinds: tuple, reach: np.ndarray) -> np.ndarray:
+    """(nworld,) bool: for every block kind the task uses, at least as many blocks of that kind
+    are within reach (``reach``, (nworld, nobj)) as the task has parts of it."""
+    ok = np.ones(len(reach), bool)
+    for kind in set(task.kinds):
+        slots = [k for k, kk in enumerate(kinds) if kk == kind]
+        ok &= reach[:, slots].sum(1) >= task.kinds.count(kind)
+    return ok
 
 
 def observe(env: BatchedEnv, observer: FactoredObserver | None, oracle: bool) -> Any:
@@ -283,8 +310,11 @@ def plan_round(env: BatchedEnv, task: Task, model: Any, decider: Decider,
         ik = _stop_ik_failures(runner, report)
         rest = blocks_at_rest(env)
         pos = env.object_poses()[0]
-        for w in np.flatnonzero(report.done | ik):
-            records[int(w)] = _ending(task, report, ik, rest, int(w), steps[int(w)])
+        lost = runner.active & ~buildable(task, tuple(env.kinds), within_reach(pos, env.held))
+        runner.active &= ~lost
+        for w in np.flatnonzero(report.done | ik | lost):
+            records[int(w)] = _ending(task, report, ik | lost, rest, int(w), steps[int(w)],
+                                      "ik_failed" if ik[w] else "out_of_reach")
             records[int(w)]["final_positions"] = pos[w].round(5).tolist()
             records[int(w)]["final_held"] = env.held[w].tolist()
     _grab_frames(runner, gif, np.ones(env.nworld, bool), result)
@@ -300,11 +330,12 @@ def _record(task: Task, reason: str, **kw) -> dict:
     return dict(task=task.name, success=reason == "success", reason=reason, **kw)
 
 
-def _ending(task: Task, report: StepReport, ik: np.ndarray, rest: np.ndarray, w: int,
-            steps: list[dict]) -> dict:
-    """The record of world ``w``'s episode, which ended in this step."""
-    if ik[w]:
-        reason = "ik_failed"
+def _ending(task: Task, report: StepReport, stopped: np.ndarray, rest: np.ndarray, w: int,
+            steps: list[dict], stop_reason: str) -> dict:
+    """The record of world ``w``'s episode, which ended in this step (``stopped``: ended by
+    the planner loop, for ``stop_reason``)."""
+    if stopped[w]:
+        reason = stop_reason
     elif report.unstable[w]:
         reason = "unstable"
     elif report.success[w]:
@@ -344,5 +375,6 @@ def local_decider(model: Any) -> Decider:
 
 
 __all__ = ["MAX_ACTIONS", "REASONS", "REST_ANGULAR", "REST_LINEAR", "Decider", "GoalExamples",
-           "PlannerPolicy", "RoundResult", "blocks_at_rest", "expert_goals", "local_decider",
-           "observe", "observe_view", "plan_round"]
+           "PlannerPolicy", "REACH_MARGIN", "RoundResult", "blocks_at_rest", "buildable",
+           "expert_goals", "local_decider", "observe", "observe_view", "plan_round",
+           "within_reach"]

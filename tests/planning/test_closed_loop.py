@@ -11,12 +11,15 @@ import torch
 from cluster.driver import WorkerPool, plan_workers
 from cluster.runtime import shutdown_ray
 from planning.closed_loop import (
+    REACH_MARGIN,
     REASONS,
     PlannerPolicy,
     blocks_at_rest,
+    buildable,
     expert_goals,
     local_decider,
     plan_round,
+    within_reach,
 )
 from planning.evaluate import (
     ModelSpec,
@@ -83,6 +86,52 @@ def test_oracle_builds_a_shapes_structure_with_algorithm_2() -> None:
     assert goal_reached(task, env.kinds, pos, quat, env.held).all() and blocks_at_rest(env).all()
     for e, n in zip(result.episodes, goals.actions, strict=True):
         assert e["actions"] <= n + 4 and e["heuristic"][-1] < 1.0
+
+
+def test_blocks_within_reach_and_whether_the_task_can_still_be_built() -> None:
+    """A block is within reach in the hand, or on the table within REACH_MARGIN of the
+    workspace; a task is buildable while every kind it uses has as many blocks within reach as
+    it has parts of that kind."""
+    edge = 0.65 + REACH_MARGIN
+    pos = np.tile([0.5, 0.0, 0.015], (2, 6, 1))
+    pos[0, 0, 0], pos[0, 1, 1], pos[0, 2, 2] = edge - 1e-3, -0.15 - REACH_MARGIN + 1e-3, 0.002
+    pos[1, :3, 0] = edge + 1e-3  # three cubes past the margin ...
+    pos[1, 3, 2] = -0.05  # ... and one below the table top
+    held = np.zeros((2, 6), bool)
+    held[1, 0] = True  # held: within reach wherever it is
+    reach = within_reach(pos, held)
+    assert reach[0].all() and reach[1].tolist() == [True, False, False, False, True, True]
+    cubes = (BlockType.CUBE,) * 6
+    assert buildable(get_task("cubes", "stack4"), cubes, reach).tolist() == [True, False]
+    reach[1, 1] = True  # a fourth cube back within reach
+    assert buildable(get_task("cubes", "stack4"), cubes, reach).all()
+    shapes = (BlockType.CUBE,) * 4 + (BlockType.BRICK,) * 2 + (BlockType.TRIANGLE,
+                                                              BlockType.ROOF)
+    task = get_task("shapes", "2b2r")  # two cubes and a roof
+    reach = np.ones((3, 8), bool)
+    reach[1, 7] = False  # the only roof out of reach
+    reach[2, :3] = False  # one cube of four left
+    assert buildable(task, shapes, reach).tolist() == [True, False, False]
+
+
+def test_an_episode_with_too_few_blocks_within_reach_ends_out_of_reach() -> None:
+    """(~10 s on 2 CPU cores.) The goal is built from a placement with two of six cubes past the
+    margin; the planner then starts from one with three past it: after its first action the
+    episode ends as ``out_of_reach`` instead of running to the budget."""
+    env = BatchedEnv(EnvConfig(nworld=1, seed=3))
+    task = get_task("cubes", "stack4")
+    qpos = env.sample_placements(1)
+    qpos[0, :2, :3] = [[0.72, -0.05, 0.015], [0.72, 0.05, 0.015]]
+    goals = expert_goals(env, task, qpos, np.ones(1, bool), seed=0, observer=None, oracle=True)
+    assert goals.ok.all()
+    qpos[0, 2, :3] = [0.45, 0.22, 0.015]
+    model = OracleModel(pick_radius=oracle_pick_radius(GRID))
+    cfg = SearchConfig(grid=GRID, heuristic="interchangeable")
+    result = plan_round(env, task, model, local_decider(model), cfg, qpos, goals,
+                        np.ones(1, bool), None)
+    (e,) = result.episodes
+    assert e["reason"] == "out_of_reach" and not e["success"] and e["actions"] == 1
+    assert blocks_outside(e) >= 3 and "out_of_reach" in REASONS
 
 
 def _states(seed: int) -> tuple[OracleObservation, OracleObservation, torch.Tensor]:

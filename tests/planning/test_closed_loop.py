@@ -114,6 +114,24 @@ def test_blocks_within_reach_and_whether_the_task_can_still_be_built() -> None:
     assert buildable(task, shapes, reach).tolist() == [True, False, False]
 
 
+def test_reach_margin_matches_picks_at_the_workspace_edge() -> None:
+    """(~2 s.) A pick at the workspace's edge holds a cube 1 cm past it, and none just past
+    REACH_MARGIN, aligned or turned 45° (in x and in y): what within_reach assumes."""
+    env = BatchedEnv(EnvConfig(nworld=6, seed=0))
+    q = env.sample_placements(6)
+    q[:, :, 3:] = [1.0, 0.0, 0.0, 0.0]
+    q[:, 1:, :3] = [[0.40 + 0.05 * (k % 3), 0.1 * (k // 3) - 0.1, 0.015] for k in range(5)]
+    past = [0.01, REACH_MARGIN + 0.005, REACH_MARGIN + 0.005] * 2
+    xy = np.array([[0.65, 0.0]] * 3 + [[0.5, 0.15]] * 3)
+    q[:, 0, :3] = np.c_[xy, np.full(6, 0.015)]
+    q[:3, 0, 0] += past[:3]
+    q[3:, 0, 1] += past[3:]
+    q[[2, 5], 0, 3:] = [np.cos(np.pi / 8), 0.0, 0.0, np.sin(np.pi / 8)]
+    env.reset(block_qpos=q)
+    held = env.step(xy).held[:, 0]
+    assert held.tolist() == [True, False, False, True, False, False]
+
+
 def test_an_episode_with_too_few_blocks_within_reach_ends_out_of_reach() -> None:
     """(~10 s on 2 CPU cores.) The goal is built from a placement with two of six cubes past the
     margin; the planner then starts from one with three past it: after its first action the

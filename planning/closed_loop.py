@@ -313,8 +313,8 @@ def plan_round(env: BatchedEnv, task: Task, model: Any, decider: Decider,
         lost = runner.active & ~buildable(task, tuple(env.kinds), within_reach(pos, env.held))
         runner.active &= ~lost
         for w in np.flatnonzero(report.done | ik | lost):
-            records[int(w)] = _ending(task, report, ik | lost, rest, int(w), steps[int(w)],
-                                      "ik_failed" if ik[w] else "out_of_reach")
+            stop = "ik_failed" if ik[w] else "out_of_reach" if lost[w] else None
+            records[int(w)] = _ending(task, report, stop, rest, int(w), steps[int(w)])
             records[int(w)]["final_positions"] = pos[w].round(5).tolist()
             records[int(w)]["final_held"] = env.held[w].tolist()
     _grab_frames(runner, gif, np.ones(env.nworld, bool), result)
@@ -330,12 +330,12 @@ def _record(task: Task, reason: str, **kw) -> dict:
     return dict(task=task.name, success=reason == "success", reason=reason, **kw)
 
 
-def _ending(task: Task, report: StepReport, stopped: np.ndarray, rest: np.ndarray, w: int,
-            steps: list[dict], stop_reason: str) -> dict:
-    """The record of world ``w``'s episode, which ended in this step (``stopped``: ended by
-    the planner loop, for ``stop_reason``)."""
-    if stopped[w]:
-        reason = stop_reason
+def _ending(task: Task, report: StepReport, stop: str | None, rest: np.ndarray, w: int,
+            steps: list[dict]) -> dict:
+    """The record of world ``w``'s episode, which ended in this step (``stop``: the reason the
+    planner loop ended it for, else None and the step's outcome decides)."""
+    if stop:
+        reason = stop
     elif report.unstable[w]:
         reason = "unstable"
     elif report.success[w]:

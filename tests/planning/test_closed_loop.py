@@ -133,7 +133,7 @@ def test_reach_margin_matches_picks_at_the_workspace_edge() -> None:
 
 
 def test_an_episode_with_too_few_blocks_within_reach_ends_out_of_reach() -> None:
-    """(~10 s on 2 CPU cores.) The goal is built from a placement with two of six cubes past the
+    """(~1 s on 2 CPU cores.) The goal is built from a placement with two of six cubes past the
     margin; the planner then starts from one with three past it: after its first action the
     episode ends as ``out_of_reach`` instead of running to the budget."""
     env = BatchedEnv(EnvConfig(nworld=1, seed=3))

@@ -72,11 +72,17 @@ VARIANTS = {
     "nomccd": (replace(FAST, multiccd=False), Schedule(), STEP),
     "ccd10_nomccd": (replace(FAST, ccd_iterations=10, ccd_tolerance=1e-4, multiccd=False),
                      Schedule(), STEP),
+    "pad8": (replace(FAST, pad_solref=(0.008, 1.0)), Schedule(), STEP),
+    "pad20": (replace(FAST, pad_solref=(0.02, 1.0)), Schedule(), STEP),
+    "pad_damp05": (replace(FAST, pad_solref=(0.004, 0.5)), Schedule(), STEP),
+    "pad_margin1": (replace(FAST, pad_margin=0.001), Schedule(), STEP),
+    "pad_margin3": (replace(FAST, pad_margin=0.003), Schedule(), STEP),
 }
 """Named variants ``(solver, schedule, physics step [s])``: the committed settings, the issue's
 probe variants, a shorter schedule, longer steps with each phase's duration kept, and cheaper
 convex collisions (the Shapes prisms: fewer GJK/EPA iterations at a float32-sized tolerance,
-one contact per convex pair). MJWarp caps EPA at 16 iterations where every convex pair is
+one contact per convex pair), and the finger pads' contact (softer or less damped ``solref``,
+a contact margin). MJWarp caps EPA at 16 iterations where every convex pair is
 box-box (Cubes) and at ``ccd_iterations`` (MuJoCo's default 35) otherwise (Shapes)."""
 
 DEFAULT_TASKS = ("cubes:stack4", "cubes:stairs", "cubes:wall", "shapes:2b2b2r",

@@ -68,7 +68,8 @@ PLACEMENT_TRIES = 200
 PLACEMENT_CHUNK = 512
 """Worlds whose placements are drawn together (bounds the sampler's memory to ~60 MB)."""
 TOUCH_DIST = 0.002
-"""A contact closer than this counts as a finger touching an object [m]."""
+"""A contact closer than this (beyond the pads' contact margin) counts as a finger touching an
+object [m]."""
 MAX_QVEL = 100.0
 _GEOMGROUP_SCENE = mjw.vec6(1, 0, 0, 0, 0, 0) if hasattr(mjw, "vec6") else \
     wp.types.vector(6, float)(1.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -172,6 +173,7 @@ def _finger_touch(
     geom_obj: wp.array(dtype=int),
     pad_left: int,
     pad_right: int,
+    touch_dist: float,
     touch: wp.array3d(dtype=int),
     min_dist: wp.array(dtype=float),
 ):
@@ -182,7 +184,7 @@ def _finger_touch(
     w = contact_world[i]
     dist = contact_dist[i]
     wp.atomic_min(min_dist, w, dist)
-    if dist > TOUCH_DIST:
+    if dist > touch_dist:
         return
     side = -1
     obj = -1
@@ -485,7 +487,8 @@ class BatchedEnv:
         wp.launch(_finger_touch, dim=self.data.naconmax,
                   inputs=[self.data.nacon, self.data.contact.geom, self.data.contact.dist,
                           self.data.contact.worldid, self._geom_obj,
-                          self.index.pad_geoms[0], self.index.pad_geoms[1]],
+                          self.index.pad_geoms[0], self.index.pad_geoms[1],
+                          TOUCH_DIST + self.config.solver.pad_margin],
                   outputs=[self._touch, self._min_dist], device=self.device)
         left, right = self._touch.numpy().transpose(2, 0, 1) == 1
         held = held_objects(left, right)

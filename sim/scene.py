@@ -80,7 +80,8 @@ CONES = {"elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC, "pyramidal": mujoco.mjtCone
 
 @dataclass(frozen=True)
 class SolverConfig:
-    """MuJoCo solver options of the scene (``MjModel.opt``); both physics backends read them.
+    """MuJoCo solver options of the scene (``MjModel.opt``) and the finger pads' contact
+    parameters; both physics backends read them.
 
     Chosen by measurement (``benchmarks/solver_sweep.py``, tables in ``benchmarks/RESULTS.md``):
     pyramidal friction cones, impratio 1, 5 Newton and 5 line-search iterations and no noslip
@@ -103,6 +104,13 @@ class SolverConfig:
     multiccd: bool = True
     """Several contacts per convex pair (MuJoCo's default): a prism resting on a face touches
     at more than one point."""
+    pad_solref: tuple[float, float] = (0.004, 1.0)
+    """The finger pads' contact ``solref`` (time constant [s], damping ratio): stiffer than
+    MuJoCo's default 0.02 so a grasped block sinks less into the pads. MuJoCo raises a time
+    constant below 2 × timestep to 2 × timestep (at a 3 ms step: 6 ms)."""
+    pad_margin: float = 0.0
+    """The finger pads' contact margin [m]: contacts (constraint rows) form this far before
+    the pads touch a block."""
 
     def __post_init__(self) -> None:
         if self.cone not in CONES:
@@ -112,6 +120,9 @@ class SolverConfig:
             raise ValueError("solver and ccd iterations must be >= 1 and noslip_iterations >= 0")
         if not self.ccd_tolerance > 0:
             raise ValueError(f"ccd_tolerance must be > 0, got {self.ccd_tolerance}")
+        if not (self.pad_solref[0] > 0 and self.pad_solref[1] > 0) or self.pad_margin < 0:
+            raise ValueError(f"pad_solref must be > 0 and pad_margin >= 0, got "
+                             f"{self.pad_solref} and {self.pad_margin}")
 
 
 @dataclass
@@ -200,8 +211,9 @@ def _add_arm(spec: mujoco.MjSpec) -> mujoco.MjsBody:
     return parent
 
 
-def _add_gripper(spec: mujoco.MjSpec, link6: mujoco.MjsBody) -> None:
-    """A Robotiq-2F-85-like parallel gripper on the flange, closing along the flange y axis."""
+def _add_gripper(spec: mujoco.MjSpec, link6: mujoco.MjsBody, solver: SolverConfig) -> None:
+    """A Robotiq-2F-85-like parallel gripper on the flange, closing along the flange y axis;
+    its pads' contact parameters come from ``solver``."""
     flange = link6.add_body(name="hand", pos=[0, 0, DH_D[5]], gravcomp=1.0)
     flange.add_geom(
         name="palm", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.02, 0.045, 0.02], pos=[0, 0, 0.02],
@@ -219,8 +231,9 @@ def _add_gripper(spec: mujoco.MjSpec, link6: mujoco.MjsBody) -> None:
             name=f"pad_{side}", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(PAD_SIZE),
             pos=[0, sign * (FINGER_STROKE + PAD_SIZE[1]), pad_z], mass=0.05, group=1,
             contype=_BLOCK_BIT, conaffinity=_BLOCK_BIT, condim=4,
-            friction=[2.0, 0.05, 0.001], solref=[0.004, 1.0], solimp=[0.95, 0.99, 0.001, 0.5, 2],
-            priority=1, rgba=[0.1, 0.1, 0.1, 1],
+            friction=[2.0, 0.05, 0.001], solref=list(solver.pad_solref),
+            solimp=[0.95, 0.99, 0.001, 0.5, 2], margin=solver.pad_margin, priority=1,
+            rgba=[0.1, 0.1, 0.1, 1],
         )
     spec.add_equality(
         type=mujoco.mjtEq.mjEQ_JOINT, name1="finger_right", name2="finger_left",
@@ -279,7 +292,7 @@ def build_spec(config: SceneConfig) -> mujoco.MjSpec:
         spec.worldbody.add_camera(name=cam.name, pos=cam.pos,
                                   xyaxes=_look_at_xyaxes(pos, target), fovy=cam.fovy)
 
-    _add_gripper(spec, _add_arm(spec))
+    _add_gripper(spec, _add_arm(spec), solver)
     for i, act_name in enumerate(f"joint{k}" for k in range(1, 7)):
         spec.add_actuator(
             name=f"act_{act_name}", target=act_name, trntype=mujoco.mjtTrn.mjTRN_JOINT,

@@ -15,6 +15,18 @@ def test_default_solver_is_the_measured_one():
     assert (model.opt.ccd_iterations, model.opt.ccd_tolerance) == (default.ccd_iterations,
                                                                    default.ccd_tolerance)
     assert not model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_MULTICCD
+    pad = model.geom("pad_left").id
+    assert tuple(model.geom_solref[pad]) == pytest.approx((0.004, 1.0))  # 2 x timestep: the
+    assert model.geom_margin[pad] == 0.0  # stiffest MuJoCo allows; softer slips (RESULTS.md)
+
+
+def test_pad_contact_options_reach_both_pads():
+    model, _ = build_model(SceneConfig(solver=SolverConfig(pad_solref=(0.01, 0.5),
+                                                           pad_margin=0.002)))
+    for side in ("left", "right"):
+        pad = model.geom(f"pad_{side}").id
+        assert tuple(model.geom_solref[pad]) == pytest.approx((0.01, 0.5))
+        assert model.geom_margin[pad] == pytest.approx(0.002)
 
 
 def test_solver_options_reach_the_model():
@@ -33,10 +45,24 @@ def test_solver_options_reach_the_model():
                                        (dict(iterations=0), "iterations"),
                                        (dict(noslip_iterations=-1), "noslip"),
                                        (dict(ccd_iterations=0), "ccd"),
-                                       (dict(ccd_tolerance=0.0), "ccd_tolerance")])
+                                       (dict(ccd_tolerance=0.0), "ccd_tolerance"),
+                                       (dict(pad_solref=(0.0, 1.0)), "pad_solref"),
+                                       (dict(pad_margin=-0.001), "pad_margin")])
 def test_bad_solver_options_are_refused(kw, match):
     with pytest.raises(ValueError, match=match):
         SolverConfig(**kw)
+
+
+def test_a_pad_margin_still_reads_the_grasp():
+    """A contact margin holds the block that far from the pads; the grasp reading allows it."""
+    from sim.env import BatchedEnv, EnvConfig
+
+    env = BatchedEnv(EnvConfig(nworld=2, backend="mujoco",
+                               solver=SolverConfig(pad_margin=0.003)))
+    pos = env.object_poses()[0]
+    env.step(pos[:, 0, :2])
+    assert env.held[:, 0].all()
+    assert (env.object_poses()[0][:, 0, 2] > pos[:, 0, 2] + 0.3).all()  # lifted, really held
 
 
 def test_timestep_reaches_the_model_from_the_env_config():

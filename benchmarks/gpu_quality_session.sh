@@ -24,7 +24,9 @@
 #                 (default 4,096 and 8,192) worlds, plain MuJoCo (all CPU threads) beside it at
 #                 4,096, in the last stage's kernel cache if any; POLICY_STEPS=K adds K
 #                 data-policy steps per env, their physics timed alone (collection's primitives);
-#                 PICK_OBJECTS="6 0 7": the table primitives at those blocks (Shapes' prisms)
+#                 PICK_OBJECTS="6 0 7": the table primitives at those blocks (Shapes' prisms);
+#                 PHYSICS_COLUMNS="mjwarp mjwarp_one_graph": chunked CUDA graphs against one
+#                 graph per primitive (capture cost and speed), no plain MuJoCo
 #   ccd-speed     Shapes convex-collision variants $CCD_VARIANTS (default fast ccd16 ccd10):
 #                 physics of table picks and of 5 data-policy steps at 4,096 worlds
 #                 (solver_sweep.py), alone
@@ -118,7 +120,7 @@ for stage in "$@"; do
           python benchmarks/sim_throughput.py --device $DEV --env $e \
             --nworld ${PHYSICS_WORLDS:-4096 8192} --primitives 2 --policy-steps ${POLICY_STEPS:-0} \
             ${PICK_OBJECTS:+--objects $PICK_OBJECTS} \
-            --columns mjwarp mujoco --mujoco-max-nworld 4096 \
+            --columns ${PHYSICS_COLUMNS:-mjwarp mujoco} --mujoco-max-nworld 4096 \
             --out "$OUT/sim_throughput_$e.json" ) 2>&1 | grep --line-buffered -v '^Module ' \
           | tee -a "$OUT/session.log"
       done ;;

@@ -5,6 +5,9 @@ blocks of three kinds; the arm executing real pick primitives at a block) runs i
 in the same run:
 
 * ``mjwarp``: ``BatchedEnv(backend="warp")`` on the chosen device (MJWarp);
+* ``mjwarp_one_graph`` (not by default): the same with each primitive captured as one CUDA graph
+  (``EnvConfig.graph_steps`` 0) instead of graphs of ``GRAPH_STEPS`` steps: the capture's cost
+  (``warmup_s``, the first primitive) and the replay's speed, side by side;
 * ``mujoco_backend``: ``BatchedEnv(backend="mujoco")``, plain MuJoCo ``mj_step`` per world on a
   thread pool of ``--threads`` (default all CPU threads), the whole env step (height rays, IK,
   control, state copy into the shared MJWarp data, finger-touch inspection) included;
@@ -162,7 +165,10 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None,
                         help="threads of the plain-MuJoCo columns (default: all CPU threads)")
     parser.add_argument("--columns", nargs="+", default=["mjwarp", "mujoco_backend", "mujoco"],
-                        choices=["mjwarp", "mujoco_backend", "mujoco"])
+                        choices=["mjwarp", "mjwarp_one_graph", "mujoco_backend", "mujoco"],
+                        help="mjwarp_one_graph: MJWarp capturing each primitive as one CUDA "
+                             "graph (graph_steps 0) instead of the default chunks, after "
+                             "mjwarp: its warmup_s is the capture's cost")
     parser.add_argument("--mujoco-max-nworld", type=int, default=1 << 30,
                         help="skip the plain-MuJoCo columns above this nworld")
     parser.add_argument("--out", default="sim_throughput.json")
@@ -184,6 +190,16 @@ def main() -> None:
                                       args.primitives, args.policy_steps, args.objects)
             _print_env(f"MJWarp({args.device})", n, row["mjwarp"])
             _write(args.out, info)
+        if "mjwarp_one_graph" in args.columns:
+            row["mjwarp_one_graph"] = bench_env(
+                EnvConfig(env=args.env, nworld=n, device=args.device, backend="warp",
+                          graph_steps=0), args.primitives, args.policy_steps, args.objects)
+            _print_env(f"MJWarp({args.device}) one graph", n, row["mjwarp_one_graph"])
+            for name in ("mjwarp", "mjwarp_one_graph"):
+                if name in row:
+                    print(f"nworld {n:6d} | {name} warm-up primitive (capture) "
+                          f"{row[name]['warmup_s']:.1f} s", flush=True)
+            _write(args.out, info)
         if n > args.mujoco_max_nworld:
             continue
         if "mujoco_backend" in args.columns:
@@ -196,8 +212,8 @@ def main() -> None:
             row["mujoco"] = bench_rollout(args.env, n, args.primitives, threads,
                                           (args.objects or [0])[0])
             print(_line(f"MuJoCo rollout (x{threads})", n, row["mujoco"]), flush=True)
-        if "mjwarp" in row and len(row) > 1:
-            base = row.get("mujoco_backend", row.get("mujoco"))
+        base = row.get("mujoco_backend", row.get("mujoco"))
+        if "mjwarp" in row and base:
             print(f"nworld {n:6d} | MJWarp / plain MuJoCo "
                   f"{row['mjwarp']['world_steps_per_s'] / base['world_steps_per_s']:.3f}",
                   flush=True)

@@ -32,7 +32,7 @@ from sim.blocks import (
     WORKSPACE_LO,
     block_sizes,
 )
-from sim.physics import OVERFLOW_UNSTABLE, make_physics, resolve_backend
+from sim.physics import GRAPH_STEPS, OVERFLOW_UNSTABLE, make_physics, resolve_backend
 from sim.scene import (
     ARM_KP,
     ARM_KV,
@@ -132,6 +132,9 @@ class EnvConfig:
     timestep: float = SceneConfig.timestep
     """Physics step [s]; ``schedule`` counts steps, so scale it with the step to keep each
     phase's duration."""
+    graph_steps: int = GRAPH_STEPS
+    """Physics steps per captured CUDA graph (MJWarp on CUDA): a primitive replays graphs of
+    this many steps and one of the remainder; 0 captures the whole primitive as one graph."""
 
 
 def default_config() -> EnvConfig:
@@ -242,8 +245,9 @@ class BatchedEnv:
     """``nworld`` UR5 block worlds on one device, driven by ``step(xy)`` pick/place primitives."""
 
     def __init__(self, config: EnvConfig) -> None:
-        if config.nworld < 1:
-            raise ValueError(f"nworld must be >= 1, got {config.nworld}")
+        if config.nworld < 1 or config.graph_steps < 0:
+            raise ValueError(f"nworld must be >= 1 and graph_steps >= 0, got {config.nworld} "
+                             f"and {config.graph_steps}")
         self.config = config
         self.device = wp.get_device(config.device)
         self.torch_device = torch.device("cuda", self.device.ordinal) if self.device.is_cuda \
@@ -261,7 +265,7 @@ class BatchedEnv:
         self.physics = make_physics(
             self.backend, self.mj_model, nworld, self.device, config.schedule.segments(),
             [kv / kp for kv, kp in zip(ARM_KV, ARM_KP, strict=True)] + [0.0],
-            config.nconmax, config.njmax, threads=config.threads)
+            config.nconmax, config.njmax, threads=config.threads, graph_steps=config.graph_steps)
         self.model, self.data = self.physics.model, self.physics.data
         with wp.ScopedDevice(self.device):
             geom_obj = np.full(self.mj_model.ngeom, -1, dtype=np.int32)

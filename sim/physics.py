@@ -6,7 +6,7 @@ recording) lives in the env and reads the batch's state from one MJWarp ``Data``
 zero-copy torch views of its arrays), whichever backend steps it:
 
 * :class:`WarpPhysics` (``backend="warp"``) is MJWarp itself: ``data`` *is* the simulation, on
-  ``cpu`` or ``cuda:N``; on CUDA a whole primitive is one captured graph.
+  ``cpu`` or ``cuda:N``; on CUDA a primitive replays captured graphs of ``GRAPH_STEPS`` steps.
 * :class:`MujocoPhysics` (``backend="mujoco"``, CPU only) steps one plain MuJoCo ``MjData`` per
   world with ``mujoco.mj_step`` on a thread pool (MuJoCo releases the GIL while it steps), each
   thread running whole primitives of single worlds, and after every primitive or reset copies
@@ -124,6 +124,20 @@ def _track_peak(nefc: wp.array(dtype=int), nacon: wp.array(dtype=int),
     wp.atomic_max(peak, w, 1, nacon[0])
 
 
+GRAPH_STEPS = 40
+"""Physics steps per captured CUDA graph. A primitive replays graphs of this many steps (and
+one of the remainder) rather than one graph of all its steps: capturing costs time per launch
+captured (one ``mjw.step`` of the Cubes scene is ~114 launches; a whole 480-step primitive took
+20 s to capture and run at 10,240 worlds on an H100), a replay costs the same either way."""
+
+
+def graph_chunks(steps: int, size: int = GRAPH_STEPS) -> list[int]:
+    """Step counts of the graphs one primitive of ``steps`` replays, in order (``size`` 0: one
+    graph of all the steps)."""
+    size = size or steps
+    return [size] * (steps // size) + ([steps % size] if steps % size else []) if steps else []
+
+
 # ---------------------------------------------------------------------------------- backends
 class Physics:
     """What both backends share: the MJWarp ``model``/``data`` of the batch on ``device``, the
@@ -169,10 +183,12 @@ class WarpPhysics(Physics):
 
     name = "warp"
 
-    def __init__(self, *args, **kwargs) -> None:
+    def __init__(self, *args, graph_steps: int = GRAPH_STEPS, **kwargs) -> None:
         super().__init__(*args, **kwargs)
+        self._chunks = graph_chunks(self.steps, graph_steps)
         self._t = wp.zeros(1, dtype=int, device=self.device)
-        self._graph = None
+        self._graphs: dict[int, wp.Graph] = {}
+        """Captured graphs by step count (CUDA only)."""
         self._record: list[torch.Tensor] | None = None
 
     def reset(self, mask: np.ndarray) -> None:
@@ -184,25 +200,27 @@ class WarpPhysics(Physics):
 
     def run(self, keys: torch.Tensor, record: bool) -> torch.Tensor | None:
         wp.copy(self._keys, wp.from_torch(keys.float().contiguous()))
-        self._t.zero_()
         self._record = [] if record else None
-        if self.device.is_cuda and not record:
-            if self._graph is None:
-                with wp.ScopedCapture(device=self.device) as capture:
-                    self._loop()
-                self._graph = capture.graph
-                self._t.zero_()
-            wp.capture_launch(self._graph)
-        else:
-            self._loop()
+        graphs = self.device.is_cuda and not record
+        for n in set(self._chunks) - set(self._graphs) if graphs else ():
+            with wp.ScopedCapture(device=self.device) as capture:
+                self._loop(n)
+            self._graphs[n] = capture.graph
+        self._t.zero_()
+        for n in self._chunks:
+            if graphs:
+                wp.capture_launch(self._graphs[n])
+            else:
+                self._loop(n)
         wp.synchronize_device(self.device)
         mjw.forward(self.model, self.data)
         rec, self._record = self._record, None
         return torch.stack(rec) if record else None
 
-    def _loop(self) -> None:
+    def _loop(self, steps: int) -> None:
+        """``steps`` physics steps from the step counter ``_t`` on."""
         qpos, ctrl = wp.to_torch(self.data.qpos), wp.to_torch(self.data.ctrl)
-        for _ in range(self.steps):
+        for _ in range(steps):
             wp.launch(_set_ctrl, dim=(self.nworld, self.mj_model.nu),
                       inputs=[self._keys, self._seg_end, self._t, self._ff_gain,
                               self.mj_model.opt.timestep], outputs=[self.data.ctrl])
@@ -342,17 +360,19 @@ class MujocoPhysics(Physics):
 
 def make_physics(backend: str, mj_model: mujoco.MjModel, nworld: int,
                  device: wp.context.Device, segments: Sequence[int], ff_gain: Sequence[float],
-                 nconmax: int, njmax: int, threads: int | None = None) -> Physics:
+                 nconmax: int, njmax: int, threads: int | None = None,
+                 graph_steps: int = GRAPH_STEPS) -> Physics:
     """The physics of ``backend`` (``warp`` or ``mujoco``; resolve ``auto`` first with
-    :func:`resolve_backend`) for ``nworld`` copies of ``mj_model`` on ``device``."""
+    :func:`resolve_backend`) for ``nworld`` copies of ``mj_model`` on ``device``; ``threads``
+    concerns ``mujoco`` only, ``graph_steps`` (:func:`graph_chunks`) ``warp`` on CUDA only."""
     args = (mj_model, nworld, device, segments, ff_gain, nconmax, njmax)
     if backend == "warp":
-        return WarpPhysics(*args)
+        return WarpPhysics(*args, graph_steps=graph_steps)
     if backend == "mujoco":
         return MujocoPhysics(*args, threads=threads)
     raise ValueError(f"unknown backend {backend!r}")
 
 
-__all__ = ["BACKENDS", "MIRRORED", "OVERFLOW_UNSTABLE", "MujocoPhysics", "Physics",
-           "WarpPhysics", "default_threads", "make_physics", "primitive_ctrl",
-           "resolve_backend"]
+__all__ = ["BACKENDS", "GRAPH_STEPS", "MIRRORED", "OVERFLOW_UNSTABLE", "MujocoPhysics",
+           "Physics", "WarpPhysics", "default_threads", "graph_chunks", "make_physics",
+           "primitive_ctrl", "resolve_backend"]

@@ -15,7 +15,7 @@ import torch
 import warp as wp
 
 from sim.env import BatchedEnv, EnvConfig, Schedule
-from sim.physics import MIRRORED, make_physics, resolve_backend
+from sim.physics import GRAPH_STEPS, MIRRORED, graph_chunks, make_physics, resolve_backend
 from sim.render import BatchRenderer
 from sim.runner import EpisodeRunner
 from sim.scene import SceneConfig, build_model
@@ -35,11 +35,21 @@ def test_auto_is_mujoco_on_the_cpu_and_warp_on_cuda():
         BatchedEnv(EnvConfig(nworld=1, backend="bullet"))
 
 
+def test_a_primitive_replays_whole_graphs_and_the_remainder():
+    assert graph_chunks(480) == [GRAPH_STEPS] * (480 // GRAPH_STEPS)
+    assert graph_chunks(83, 40) == [40, 40, 3] and graph_chunks(17, 40) == [17]
+    assert graph_chunks(0) == [] and graph_chunks(480, 0) == [480]  # 0: one graph
+    with pytest.raises(ValueError, match="graph_steps >= 0"):
+        BatchedEnv(EnvConfig(nworld=1, graph_steps=-1))
+
+
 def test_one_control_law_gives_both_backends_the_same_targets():
     """Random keyframes through a short schedule: the recorded ctrl is identical, bit for bit
-    (MJWarp evaluates it step by step, MuJoCo for the whole primitive up front)."""
+    (MJWarp evaluates it step by step, in chunks of the CUDA graphs' size with one step counter
+    across them, MuJoCo for the whole primitive up front)."""
     model, _ = build_model(SceneConfig())
-    segments, gains = (3, 2, 5, 1, 4, 2), [0.05] * 6 + [0.0]
+    segments, gains = (30, 10, 12, 3, 20, 8), [0.05] * 6 + [0.0]  # 83 steps: 40 + 40 + 3
+    assert len(graph_chunks(sum(segments))) == 3
     keys = torch.as_tensor(np.random.default_rng(0).uniform(-1, 1, (2, 7, model.nu)))
     ctrl = {}
     for name in BACKENDS:

@@ -17,7 +17,8 @@ backend (``--backend``: MJWarp, or plain MuJoCo on the CPU's threads):
 - **expert**: the optimal expert's success on ``--tasks`` (``--episodes`` each, one batch of
   worlds per env), unstable worlds counted.
 
-Prints a table and writes JSON after every variant.
+Prints a table and writes JSON after every measurement (a speed row, the slip test, an env's
+experts), so a run cut short keeps what it measured.
 
     python benchmarks/solver_sweep.py --device cuda --nworld 4096 --episodes 100 --out s.json
     python benchmarks/solver_sweep.py --device cpu --nworld 4 --episodes 2 --slip-worlds 2 \
@@ -223,7 +224,7 @@ def main() -> None:
     args.tasks = expand_tasks(args.tasks)
     rows = []
 
-    def save() -> None:  # after every env, so a run cut short keeps what it measured
+    def save() -> None:  # after every measurement, so a run cut short keeps what it measured
         with open(args.out, "w") as f:
             json.dump(dict(device=args.device, backend=args.backend, args=vars(args), rows=rows),
                       f, indent=2)
@@ -232,13 +233,17 @@ def main() -> None:
         variant = parse_variant(text)
         t0 = time.perf_counter()
         row = dict(variant=variant[0], solver=asdict(variant[1]), schedule=asdict(variant[2]),
-                   timestep=variant[3],
-                   speed=[bench_env(env_config(args, variant, n, args.speed_env),
-                                    args.primitives, args.policy_steps)
-                          for n in args.nworld],
-                   slip=carry_slip(args, variant, args.slip_worlds) if args.slip_worlds else {},
-                   expert=[])
+                   timestep=variant[3], speed=[], slip={}, expert=[])
         rows.append(row)
+        for n in args.nworld:
+            row["speed"].append(bench_env(env_config(args, variant, n, args.speed_env),
+                                          args.primitives, args.policy_steps))
+            print(f"  {variant[0]} speed at {n} worlds: {row['speed'][-1]['primitives_per_s']:.0f}"
+                  f" primitives/s, {time.perf_counter() - t0:.0f} s", flush=True)
+            save()
+        if args.slip_worlds:
+            row["slip"] = carry_slip(args, variant, args.slip_worlds)
+            save()
         for env, names in by_env(args.tasks).items():
             row["expert"] += expert(args, variant, env, names)
             save()

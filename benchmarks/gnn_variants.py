@@ -11,6 +11,7 @@ predictions and the choices of ``--worlds`` worlds against the first variant's:
 - ``gram``: the eighth session's first form of it: the edge LayerNorm's statistics from a
   K x K Gram product of the projections, then one pointwise map over the K x K edges and the
   sum over senders (on an H200 inductor still wrote two edge-sized tensors);
+- ``committed_cdt``: the committed layer compiled with inductor's coordinate-descent tuning;
 - ``edges``: the layer before both, which builds the ``K × K × H`` edge activations,
   subtracts the self-edge off their diagonal and multiplies strided weight blocks (kept here
   as the reference).
@@ -87,7 +88,12 @@ def _offdiag(k: int, device) -> torch.Tensor:
     return (~torch.eye(k, dtype=torch.bool, device=device))[:, :, None]
 
 
-VARIANTS = {"committed": COMMITTED, "gram": forward_gram, "edges": forward_edges}
+VARIANTS = {"committed": (COMMITTED, {}),
+            "committed_cdt": (COMMITTED, {"coordinate_descent_tuning": True}),
+            "gram": (forward_gram, {}), "edges": (forward_edges, {})}
+"""Name → (``GNNLayer.forward``, inductor options while it compiles): ``committed_cdt`` is the
+committed layer with inductor's coordinate-descent tuning of each Triton kernel's block sizes
+and warps (a compile setting, not a formulation)."""
 
 
 def run_variant(name: str, ens: VectorizedEnsemble, obs: torch.Tensor, goal_obs: torch.Tensor,
@@ -95,12 +101,22 @@ def run_variant(name: str, ens: VectorizedEnsemble, obs: torch.Tensor, goal_obs:
                 device: torch.device) -> tuple[dict, torch.Tensor]:
     """Time one decision of world 0 per precision (compiled) and keep every world's choice;
     also returns the variant's float32 predictions for 1,000 candidates."""
-    model_lib.GNNLayer.forward = VARIANTS[name]
+    forward, options = VARIANTS[name]
+    model_lib.GNNLayer.forward = forward
     torch._dynamo.reset()
     row = {"variant": name}
     with torch.no_grad():
         pred = ens.predict_next(z, acts[:1000]).float()
     cfg = SearchConfig(grid=args.grid, memory_budget=args.memory_budget)
+    with torch._inductor.config.patch(options):  # compiles happen at the first calls
+        _time_precisions(name, row, ens, obs, goal_obs, cfg, args, device)
+    return row, pred
+
+
+def _time_precisions(name: str, row: dict, ens: VectorizedEnsemble, obs: torch.Tensor,
+                     goal_obs: torch.Tensor, cfg: SearchConfig, args: argparse.Namespace,
+                     device: torch.device) -> None:
+    """Into ``row``: per precision, the compiled decision's median ms and each world's choice."""
     for precision in args.precisions:
         model = EnsembleModel(ens, DELTA, precision=precision, compile=True)
         fn = _decide_fn(model, obs[:1], goal_obs[:1], cfg)
@@ -110,7 +126,6 @@ def run_variant(name: str, ens: VectorizedEnsemble, obs: torch.Tensor, goal_obs:
             for w in range(obs.shape[0])]
         if args.profile and precision == args.precisions[-1]:
             profile(fn, device, args.profile, f"variant {name} {precision}+compile")
-    return row, pred
 
 
 def main(argv: list[str] | None = None) -> int:

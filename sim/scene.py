@@ -105,9 +105,10 @@ class SolverConfig:
     """Several contacts per convex pair (MuJoCo's default): a prism resting on a face touches
     at more than one point."""
     pad_solref: tuple[float, float] = (0.004, 1.0)
-    """The finger pads' contact ``solref`` (time constant [s], damping ratio): stiffer than
-    MuJoCo's default 0.02 so a grasped block sinks less into the pads. MuJoCo raises a time
-    constant below 2 × timestep to 2 × timestep (at a 3 ms step: 6 ms)."""
+    """The finger pads' contact ``solref`` (time constant [s], damping ratio): the stiffest
+    MuJoCo allows at the 2 ms step, since softer pads let a carried block slip (95th
+    percentile 3.9 mm here, 7.8 mm at 8 ms, 73 mm at MuJoCo's default 20 ms). MuJoCo raises a
+    time constant below 2 × timestep to 2 × timestep (at a 3 ms step: 6 ms)."""
     pad_margin: float = 0.0
     """The finger pads' contact margin [m]: contacts (constraint rows) form this far before
     the pads touch a block."""

@@ -245,9 +245,10 @@ class BatchedEnv:
     """``nworld`` UR5 block worlds on one device, driven by ``step(xy)`` pick/place primitives."""
 
     def __init__(self, config: EnvConfig) -> None:
-        if config.nworld < 1 or config.graph_steps < 0:
-            raise ValueError(f"nworld must be >= 1 and graph_steps >= 0, got {config.nworld} "
-                             f"and {config.graph_steps}")
+        if config.nworld < 1:
+            raise ValueError(f"nworld must be >= 1, got {config.nworld}")
+        if config.graph_steps < 0:
+            raise ValueError(f"graph_steps must be >= 0, got {config.graph_steps}")
         self.config = config
         self.device = wp.get_device(config.device)
         self.torch_device = torch.device("cuda", self.device.ordinal) if self.device.is_cuda \

@@ -134,8 +134,10 @@ captured (one ``mjw.step`` of the Cubes scene is ~114 launches; a whole 480-step
 def graph_chunks(steps: int, size: int = GRAPH_STEPS) -> list[int]:
     """Step counts of the graphs one primitive of ``steps`` replays, in order (``size`` 0: one
     graph of all the steps)."""
-    size = size or steps
-    return [size] * (steps // size) + ([steps % size] if steps % size else []) if steps else []
+    if steps == 0:
+        return []
+    whole, rest = divmod(steps, size or steps)
+    return [size or steps] * whole + ([rest] if rest else [])
 
 
 # ---------------------------------------------------------------------------------- backends
@@ -202,10 +204,11 @@ class WarpPhysics(Physics):
         wp.copy(self._keys, wp.from_torch(keys.float().contiguous()))
         self._record = [] if record else None
         graphs = self.device.is_cuda and not record
-        for n in set(self._chunks) - set(self._graphs) if graphs else ():
-            with wp.ScopedCapture(device=self.device) as capture:
-                self._loop(n)
-            self._graphs[n] = capture.graph
+        if graphs:
+            for n in set(self._chunks) - self._graphs.keys():  # first use: capture, not run
+                with wp.ScopedCapture(device=self.device) as capture:
+                    self._loop(n)
+                self._graphs[n] = capture.graph
         self._t.zero_()
         for n in self._chunks:
             if graphs:

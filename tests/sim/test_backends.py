@@ -39,7 +39,7 @@ def test_a_primitive_replays_whole_graphs_and_the_remainder():
     assert graph_chunks(480) == [GRAPH_STEPS] * (480 // GRAPH_STEPS)
     assert graph_chunks(83, 40) == [40, 40, 3] and graph_chunks(17, 40) == [17]
     assert graph_chunks(0) == [] and graph_chunks(480, 0) == [480]  # 0: one graph
-    with pytest.raises(ValueError, match="graph_steps >= 0"):
+    with pytest.raises(ValueError, match="graph_steps must be >= 0"):
         BatchedEnv(EnvConfig(nworld=1, graph_steps=-1))
 
 

@@ -60,7 +60,7 @@ for stage in "${@:-throughput}"; do
       cp $D/train.log "$OUT/train.log"; cp $D/run/summary.json "$OUT/train_summary.json" ;;
     sweep)
       python benchmarks/plan_delta_sweep.py $D/run --env cubes --task stack4 \
-        --episodes ${SWEEP_EPISODES:=20} --worlds ${SWEEP_EPISODES} --grid ${GRID:=100} \
+        --episodes ${SWEEP_EPISODES:=20} --grid ${GRID:=100} \
         --deltas ${DELTAS:=0.1 0.3 1 3} --failed-pick-radius ${FPR:-0} --device $DEV --write \
         --runs $D/sweep \
         --out "$OUT/delta_sweep.json" 2>&1 | grep -v '^plan \|^Module ' | tee -a "$OUT/session.log" ;;

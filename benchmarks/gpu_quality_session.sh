@@ -40,9 +40,10 @@
 #                 correctness, not its speed, is measured: it may share the GPU)
 #   oracle        oracle closed loop, 5 Cubes tasks x $ORACLE_EPISODES episodes
 #   delta         issue 13's δ grid search on the pipeline's ensemble: closed-loop stack4,
-#                 $DELTA_EPISODES (default 20) episodes per δ of $DELTAS (default 0.05 0.5 1.5;
-#                 the pipeline's plan step gives 0.175), failed-pick memory 0.02 m, one process
-#                 per δ side by side (success rates only: they share the GPU)
+#                 $DELTA_EPISODES (default 20) episodes per δ of $DELTAS (default 0.05 0.5 1.5),
+#                 failed-pick memory 0.02 m, one process per δ side by side (success rates
+#                 only: they share the GPU). The pipeline (preset v3) runs its own search
+#                 (0.02 0.05 0.1 0.175) before its plan step; this stage tries other δ beside it
 #   wait          wait for the pipeline (and the -bg experts, if started) until they end or the call
 #                 has run $DEADLINE s
 # Progress is timestamped in session.log; the pipeline's log and small outputs are copied beside
@@ -57,7 +58,7 @@ DEADLINE=${DEADLINE:-560}; DEV=${DEV:-cuda}
 OVERRIDES=${OVERRIDES:-collect.worlds=10240 collect.transitions=204800 train.ensemble=5
   train.epochs=20 train.lr=5e-4 evaluate.episodes=64 evaluate.examples=200 evaluate.worlds=512
   plan.episodes=20 plan.worlds=100 plan.failed_pick_radius=0.02
-  plan.memory_budget=17179869184}  # the preset (v2) trains in TF32, compiled
+  plan.memory_budget=17179869184}  # the preset (v3) trains in TF32, compiled
 OVERRIDES=${OVERRIDES//$'\n'/ }  # one line: bg pastes it into a bash -c script
 log() { echo "[$(date +%T)] $*" | tee -a "$OUT/session.log"; }
 step() { grep -a '^\[[0-9]/[0-9]\]\|^preset' $Q/pipeline.log 2>/dev/null | tail -1; }
@@ -156,7 +157,7 @@ for stage in "$@"; do
     delta)
       for d in ${DELTAS:-0.05 0.5 1.5}; do
         python benchmarks/plan_delta_sweep.py $Q/run/model --task stack4 --deltas $d \
-          --episodes ${DELTA_EPISODES:-20} --worlds ${DELTA_EPISODES:-20} \
+          --episodes ${DELTA_EPISODES:-20} \
           --failed-pick-radius 0.02 --device $DEV --out "$OUT/delta_sweep_$d.json" \
           --runs $Q/delta_runs >"$Q/delta_$d.log" 2>&1 &
       done

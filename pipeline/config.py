@@ -7,7 +7,8 @@ device, workers and Ray address every stage uses unless its own table sets them)
 ``[collect]`` (:class:`dataset.jobs.CollectConfig`: the training transitions), ``[train]``
 (:class:`training.train.TrainConfig`, with ``[train.model]`` for
 :class:`training.model.ModelConfig` overrides), ``[evaluate]`` (:class:`EvalSetsConfig`: the
-evaluation episodes and ranking sets, and the evaluation), ``[plan]``
+evaluation episodes and ranking sets, and the evaluation), ``[delta]``
+(:class:`planning.delta.DeltaConfig`: the δ grid search before planning), ``[plan]``
 (:class:`planning.evaluate.PlanConfig`) and ``[report]`` (:class:`ReportSettings`).
 
 Overrides ``section.key=value`` (value in TOML syntax; a bare word is a string, ``a,b`` a list,
@@ -30,6 +31,8 @@ from typing import Any
 
 from dataset.jobs import CollectConfig
 from dataset.jobs import validate as validate_collect
+from planning.delta import DeltaConfig
+from planning.delta import validate as validate_delta
 from planning.evaluate import PlanConfig
 from planning.evaluate import validate as validate_plan
 from sim.config import ConfigError, check_choice, check_min, option, require
@@ -41,8 +44,9 @@ from training.train import validate as validate_train
 
 PRESET_DIR = Path(__file__).parent / "presets"
 """Where the shipped presets live (package data)."""
-DATA, MODEL, PLAN, REPORT = "data", "model", "plan", "report"
-"""Sub-directories of a pipeline run: datasets, the training run, the plan run, the report."""
+DATA, MODEL, DELTA, PLAN, REPORT = "data", "model", "delta", "plan", "report"
+"""Sub-directories of a pipeline run: datasets, the training run, the δ search, the plan run,
+the report."""
 
 
 @dataclass
@@ -86,12 +90,13 @@ class ReportSettings:
 
 
 SECTIONS: dict[str, type] = {"run": RunSettings, "collect": CollectConfig, "train": TrainConfig,
-                             "evaluate": EvalSetsConfig, "plan": PlanConfig,
-                             "report": ReportSettings}
+                             "evaluate": EvalSetsConfig, "delta": DeltaConfig,
+                             "plan": PlanConfig, "report": ReportSettings}
 """Preset tables and the dataclass each one's keys are checked against."""
 WIRED: dict[str, tuple[str, ...]] = {
     "collect": ("env", "split", "kind", "episodes", "examples", "out", "resume", "overwrite"),
     "train": ("data", "out", "resume", "overwrite", "progress"),
+    "delta": ("out",),
     "plan": ("model", "env", "out", "resume", "overwrite", "progress"),
     "report": ("out",),
 }
@@ -107,6 +112,15 @@ TABLE_FIELDS: dict[tuple[str, str], tuple[type, tuple[str, ...]]] = {
 }
 """Table-valued settings: the dataclass their keys are checked against, and its keys the
 pipeline sets itself."""
+
+
+@dataclass
+class DeltaStep:
+    """The ``delta`` step: ``[delta]``'s δ grid search with the plan step's planner
+    (:func:`planning.delta.search_delta`)."""
+
+    search: DeltaConfig
+    plan: PlanConfig
 
 
 @dataclass
@@ -284,8 +298,9 @@ def eval_set_configs(cfg: EvalSetsConfig, run: RunSettings, root: Path,
 
 
 def step_configs(cfg: PipelineConfig, root: str | Path) -> dict[str, Any]:
-    """Every step's config in run order (collect, train, evaluation sets, evaluate, plan,
-    report), with the paths of the run directory ``root`` wired in. Not validated."""
+    """Every step's config in run order (collect, train, evaluation sets, evaluate, the δ
+    search when ``[delta]`` names δ values and ``plan.delta`` is unset, plan, report), with the
+    paths of the run directory ``root`` wired in. Not validated."""
     root = Path(root)
     run = _section(cfg, "run")
     ev = _section(cfg, "evaluate")
@@ -299,8 +314,11 @@ def step_configs(cfg: PipelineConfig, root: str | Path) -> dict[str, Any]:
     steps.update(sets)
     steps["evaluate"] = EvaluateConfig(run=model, data=tuple(c.out for c in sets.values()),
                                        device=ev.device or run.device, chunk=ev.chunk)
-    steps["plan"] = _stage(PlanConfig, cfg, "plan", run, model=model, env=run.env,
-                           out=str(root / PLAN))
+    plan = _stage(PlanConfig, cfg, "plan", run, model=model, env=run.env, out=str(root / PLAN))
+    search = replace(_section(cfg, "delta"), out=str(root / DELTA))
+    if search.deltas and plan.delta is None:  # an explicit plan.delta needs no search
+        steps["delta"] = DeltaStep(search, plan)
+    steps["plan"] = plan
     steps["report"] = replace(_section(cfg, "report"), out=str(root / REPORT))
     return steps
 
@@ -333,6 +351,8 @@ def validate(cfg: PipelineConfig, steps: dict[str, Any]) -> None:
         if isinstance(step, CollectConfig):
             _check(name, validate_collect, step)  # fills in the automatic shard size
     _check("train", validate_train, steps["train"])
+    if "delta" in steps:
+        _check("delta", validate_delta, steps["delta"].search, run.env)
     _check("plan", validate_plan, replace(steps["plan"], model="oracle", resume=False,
                                           overwrite=True))
 
@@ -351,7 +371,8 @@ def resolved_json(cfg: PipelineConfig, root: str | Path, steps: dict[str, Any]) 
             "steps": {name: asdict(step) for name, step in steps.items()}}
 
 
-__all__ = ["DATA", "MODEL", "PLAN", "PRESET_DIR", "REPORT", "SECTIONS", "WIRED",
-           "EvalSetsConfig", "PipelineConfig", "ReportSettings", "RunSettings", "check_key",
-           "coerce", "eval_set_configs", "load_preset", "parse_override", "preset_names",
-           "preset_path", "resolve", "resolved_json", "set_value", "step_configs", "validate"]
+__all__ = ["DATA", "DELTA", "MODEL", "PLAN", "PRESET_DIR", "REPORT", "SECTIONS", "WIRED",
+           "DeltaStep", "EvalSetsConfig", "PipelineConfig", "ReportSettings", "RunSettings",
+           "check_key", "coerce", "eval_set_configs", "load_preset", "parse_override",
+           "preset_names", "preset_path", "resolve", "resolved_json", "set_value", "step_configs",
+           "validate"]

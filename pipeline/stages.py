@@ -64,9 +64,19 @@ class Step:
 
     def key(self, input_keys: list[str]) -> str:
         """What the step makes, as a hash of its config and its inputs' keys."""
-        conf = {k: v for k, v in asdict(self.config).items() if k not in self.free}
+        conf = _without(asdict(self.config), self.free)
         blob = json.dumps({"config": conf, "inputs": input_keys}, sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _without(conf: dict, free: tuple[str, ...]) -> dict:
+    """``conf`` without the keys of ``free``; ``a.b`` names key ``b`` of the table ``a``."""
+    out = {}
+    for k, v in conf.items():
+        inner = tuple(f.removeprefix(f"{k}.") for f in free if f.startswith(f"{k}."))
+        if k not in free:
+            out[k] = _without(v, inner) if inner and isinstance(v, dict) else v
+    return out
 
 
 def compare(saved: dict, cfg: Any, free: tuple[str, ...]) -> tuple[bool, bool]:
@@ -199,6 +209,33 @@ def plan_state(cfg: Any) -> str:
                     and not json.loads(summary.read_text())["interrupted"], paths)
 
 
+def delta_state(cfg: Any) -> str:
+    """A δ search (:class:`pipeline.config.DeltaStep`): its summary's settings against ``cfg``
+    (the planner's by planning's resume rule), every δ done, and the best in the run's
+    ``planning.json``."""
+    from planning.delta import SEARCH_SETS, SUMMARY
+    from planning.evaluate import FREE, run_delta
+
+    path = Path(cfg.search.out) / SUMMARY
+    if not path.is_file():
+        return MISSING
+    summary = json.loads(path.read_text())
+    search, search_paths = compare(summary["config"]["search"], cfg.search, ())
+    plan, plan_paths = compare(summary["config"]["plan"], cfg.plan, (*FREE, *SEARCH_SETS))
+    if not (search and plan):
+        return MISSING
+    done = summary["best"] is not None and run_delta(cfg.plan.model) == summary["best"]
+    return _partial(done, search_paths and plan_paths)
+
+
+def run_delta_search(cfg: Any, resume: bool, progress: bool) -> bool:
+    from planning.delta import search_delta
+
+    summary = search_delta(replace(cfg.plan, progress=progress), cfg.search, write=True,
+                           resume=resume)
+    return not summary["interrupted"]
+
+
 def run_plan(cfg: Any, resume: bool, progress: bool) -> bool:
     from planning.evaluate import run_plan as plan
 
@@ -212,6 +249,7 @@ def run_plan(cfg: Any, resume: bool, progress: bool) -> bool:
 def build_steps(configs: dict[str, Any]) -> list[Step]:
     """The :class:`Step` of every config of :func:`pipeline.config.step_configs`."""
     from pipeline.report import report_state, run_report
+    from planning.delta import SEARCH_SETS
     from planning.evaluate import FREE as PLAN_FREE
     from training.train import RESUME_FREE as TRAIN_FREE
 
@@ -224,9 +262,15 @@ def build_steps(configs: dict[str, Any]) -> list[Step]:
                   run_train)]
     steps += [Step(n, "evaluate", configs[n], (), data_free, dataset_state, run_dataset)
               for n in sets]
-    steps += [Step("evaluate", "evaluate", configs["evaluate"], ("train", *sets),
-                   (*EVALUATE_FREE, "run", "data"), evaluate_state, run_evaluate),
-              Step("plan", "plan", configs["plan"], ("train",), (*PLAN_FREE, "model"),
+    steps.append(Step("evaluate", "evaluate", configs["evaluate"], ("train", *sets),
+                      (*EVALUATE_FREE, "run", "data"), evaluate_state, run_evaluate))
+    delta = ("delta",) if "delta" in configs else ()
+    if delta:
+        plan_free = (*PLAN_FREE, *SEARCH_SETS, "model")
+        steps.append(Step("delta", "plan", configs["delta"], ("train",),
+                          ("search.out", *(f"plan.{k}" for k in plan_free)), delta_state,
+                          run_delta_search))
+    steps += [Step("plan", "plan", configs["plan"], ("train", *delta), (*PLAN_FREE, "model"),
                    plan_state, run_plan),
               Step("report", "report", configs["report"],
                    ("collect", "train", *sets, "evaluate", "plan"), ("out",), report_state,

@@ -27,8 +27,12 @@ def test_shipped_presets_are_versioned_and_resolve(tmp_path):
         assert isinstance(cfg.version, int) and cfg.version >= 1 and cfg.description
         # the GPU presets are checked by every library's validation on the CPU
         steps = resolve(load_preset(name, ["run.device=cpu"]), tmp_path / name)
+        searched = ["delta"] if name != "tiny" else []  # the GPU presets search δ
         assert list(steps) == ["collect", "train", "eval_train", "eval_zero_shot",
-                               "ranking_train", "ranking_zero_shot", "evaluate", "plan", "report"]
+                               "ranking_train", "ranking_zero_shot", "evaluate", *searched,
+                               "plan", "report"]
+        if searched:
+            assert steps["delta"].plan == steps["plan"] and steps["delta"].search.deltas
         assert steps["collect"].env == steps["plan"].env == cfg.settings["run"]["env"]
         assert steps["train"].data == steps["collect"].out
         assert set(steps["evaluate"].data) == {steps[n].out for n in steps

@@ -41,6 +41,9 @@ worlds = 1
 [evaluate.ranking]
 eps = [0.08]
 candidates = 2
+[delta]
+deltas = [0.1, 0.5]
+episodes = 1
 [plan]
 tasks = ["stack4"]
 episodes = 1
@@ -52,7 +55,8 @@ gifs = 1
 views = 1
 positions = 1
 """
-STEPS = ["collect", "train", "eval_train", "ranking_train", "evaluate", "plan", "report"]
+STEPS = ["collect", "train", "eval_train", "ranking_train", "evaluate", "delta", "plan",
+         "report"]
 
 
 @pytest.fixture(scope="module")
@@ -105,14 +109,17 @@ def test_a_second_run_skips_every_step_and_touches_nothing(fwm, micro, tmp_path)
 
 def test_a_changed_setting_reruns_its_step_and_what_reads_it(micro):
     preset, run, _ = micro
-    assert _actions(preset, run, "plan.grid=5") == {
-        **dict.fromkeys(STEPS, SKIP), "plan": RUN, "report": RUN}
+    searched = {"delta": RUN, "plan": RUN, "report": RUN}
+    assert _actions(preset, run, "plan.grid=5") == {**dict.fromkeys(STEPS, SKIP), **searched}
+    assert _actions(preset, run, "plan.episodes=2") == {
+        **dict.fromkeys(STEPS, SKIP), "plan": RUN, "report": RUN}  # the search sets its own
+    assert _actions(preset, run, "delta.deltas=[0.1, 0.3]") == {
+        **dict.fromkeys(STEPS, SKIP), **searched}
     assert _actions(preset, run, "train.lr=1e-3") == {
-        **dict.fromkeys(STEPS, SKIP), "train": RUN, "evaluate": RUN, "plan": RUN, "report": RUN}
+        **dict.fromkeys(STEPS, SKIP), "train": RUN, "evaluate": RUN, **searched}
     # more epochs continue the training run (fwm train --resume), the readers rerun
     assert _actions(preset, run, "train.epochs=2") == {
-        **dict.fromkeys(STEPS, SKIP), "train": RESUME, "evaluate": RUN, "plan": RUN,
-        "report": RUN}
+        **dict.fromkeys(STEPS, SKIP), "train": RESUME, "evaluate": RUN, **searched}
     assert _actions(preset, run, "evaluate.episodes=2") == {
         **dict.fromkeys(STEPS, SKIP), "eval_train": RUN, "evaluate": RUN, "report": RUN}
     assert _actions(preset, run, "collect.seed=1") == {
@@ -122,12 +129,25 @@ def test_a_changed_setting_reruns_its_step_and_what_reads_it(micro):
     assert _actions(preset, run, "run.workers=2") == dict.fromkeys(STEPS, SKIP)
 
 
+def test_the_delta_search_sets_the_plans_delta(micro):
+    """The δ search plans stack4 at every δ, stores the best in the training run's
+    planning.json, and the plan step (no plan.delta) plans with it."""
+    _, run, _ = micro
+    search = json.loads((run / "delta" / "summary.json").read_text())
+    assert [r["delta"] for r in search["rows"]] == [0.1, 0.5]
+    assert all(r["episodes"] == 1 for r in search["rows"])
+    assert search["best"] in (0.1, 0.5) and not search["interrupted"]
+    stored = json.loads((run / "model" / "planning.json").read_text())
+    assert stored["delta"] == search["best"] and stored["task"] == "stack4"
+    assert json.loads((run / "plan" / "summary.json").read_text())["delta"] == search["best"]
+
+
 def test_a_rerun_step_reruns_its_readers_in_the_run(fwm, micro, tmp_path):
     preset, run = _copy(micro, tmp_path)
     metrics = (run / "model" / "metrics.json").stat().st_mtime_ns
     gif = run / "plan" / "episodes.gif"
     result = fwm("pipeline", "--preset", preset, "--out", run, "plan.grid=5")
-    assert result.returncode == 0 and "ran plan, report in" in result.stdout
+    assert result.returncode == 0 and "ran delta, plan, report in" in result.stdout
     assert json.loads((run / "plan" / "config.json").read_text())["grid"] == 5
     assert (run / "model" / "metrics.json").stat().st_mtime_ns == metrics and gif.is_file()
     assert load_status(run)["plan"]["done"]

@@ -28,6 +28,10 @@
 #                 PICK_OBJECTS="6 0 7": the table primitives at those blocks (Shapes' prisms);
 #                 PHYSICS_COLUMNS="mjwarp mjwarp_one_graph": chunked CUDA graphs against one
 #                 graph per primitive (capture cost and speed), no plain MuJoCo
+#   clutter       clutter_probe.py at $CLUTTER_WORLDS (default 8,192) worlds of $CLUTTER_ENVS
+#                 (default shapes cubes): per primitive the Newton iterations (mean, max over
+#                 worlds, share of steps at the cap), constraint rows and contacts by pair, one
+#                 table pick then $CLUTTER_STEPS (default 4) data-policy steps (counts, no timing)
 #   ccd-speed     Shapes convex-collision variants $CCD_VARIANTS (default fast ccd16 ccd10):
 #                 physics of table picks and of 5 data-policy steps at 4,096 worlds
 #                 (solver_sweep.py), alone
@@ -127,6 +131,13 @@ for stage in "$@"; do
             --out "$OUT/sim_throughput_$e.json" ) 2>&1 | grep --line-buffered -v '^Module ' \
           | tee -a "$OUT/session.log"
       done ;;
+    clutter)  # issue 10: Newton iterations (the max over worlds, what a GPU step pays) and
+      # contacts per primitive, table vs data policy, at collection's world count
+      ( [ -s $Q/cache ] && export WARP_CACHE_PATH=$(cat $Q/cache)
+        python benchmarks/clutter_probe.py --device $DEV --env ${CLUTTER_ENVS:-shapes cubes} \
+          --nworld ${CLUTTER_WORLDS:-8192} --table 1 --policy-steps ${CLUTTER_STEPS:-4} \
+          --out "$OUT/clutter_probe.json" ) 2>&1 | grep --line-buffered -v '^Module ' \
+        | tee -a "$OUT/session.log" ;;
     ccd-speed)  # issue 10: is Shapes collection's physics the prisms' GJK/EPA (35 iterations)?
       python benchmarks/solver_sweep.py --device $DEV --variants ${CCD_VARIANTS:-fast ccd16 ccd10} \
         --speed-env shapes --nworld ${CCD_WORLDS:-4096} --primitives 2 --policy-steps 5 \

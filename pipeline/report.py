@@ -319,7 +319,8 @@ def write_report(cfg: Any, progress: bool = True) -> Path:
                  "of members' position decoders), one colour per object; "
                  + ", ".join(f"{k} {v:.1f} cm" for k, v in pos_rmse.items())
                  + " RMSE over the drawn frames")),
-        ("Table 3: planning", t3 + _planning_pictures(gifs, out)),
+        ("Table 3: planning", t3 + _delta_html(steps, plan_summary)
+         + _planning_pictures(gifs, out)),
         ("Time per step", _times_html(root)),
         ("Configuration", "<pre>" + html.escape(json.dumps(resolved, indent=2)) + "</pre>"),
     ]
@@ -329,6 +330,26 @@ def write_report(cfg: Any, progress: bool = True) -> Path:
     bar.update()
     bar.close()
     return index
+
+
+def _delta_html(steps: dict[str, Any], plan_summary: dict[str, Any]) -> str:
+    """The δ the plan used: the ``delta`` step's search table, or where δ came from."""
+    from planning.delta import SUMMARY
+
+    used = f"The plan step used δ = {plan_summary['delta']:g}"
+    if "delta" not in steps:
+        return (f'<p class="note">{used} (plan.delta, else the training run\'s planning.json, '
+                "else the paper's 0.175): this preset runs no δ search.</p>")
+    search = json.loads((Path(steps["delta"]["search"]["out"]) / SUMMARY).read_text())
+    task = steps["delta"]["search"]["task"]
+    rows = [["δ", f"{task} success", "Wilson 95 % interval", "actions per success"]]
+    for r in search["rows"]:
+        mark = " (best)" if r["delta"] == search["best"] else ""
+        aps = "–" if r["actions_per_success"] is None else f"{r['actions_per_success']:.1f}"
+        rows.append([f"{r['delta']:g}{mark}", f"{r['success']:.0%} of {r['episodes']}",
+                     f"{r['interval'][0]:.0%}–{r['interval'][1]:.0%}", aps])
+    return (f"<h3>δ search</h3>{table_html(rows)}<p class=\"note\">Closed-loop {task} at every "
+            f"δ (the paper's grid search; its 0.175 is in its own latent scale). {used}.</p>")
 
 
 def _planning_pictures(gifs: dict[str, dict], out: Path) -> str:

@@ -273,7 +273,8 @@ def build_steps(configs: dict[str, Any]) -> list[Step]:
     steps += [Step("plan", "plan", configs["plan"], ("train", *delta), (*PLAN_FREE, "model"),
                    plan_state, run_plan),
               Step("report", "report", configs["report"],
-                   ("collect", "train", *sets, "evaluate", "plan"), ("out",), report_state,
+                   ("collect", "train", *sets, "evaluate", *delta, "plan"), ("out",),
+                   report_state,
                    run_report)]
     return steps
 

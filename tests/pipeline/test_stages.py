@@ -192,10 +192,12 @@ def test_report_holds_every_table_and_picture(micro):
         assert (report / src).stat().st_size > 0, src
         assert not src.startswith(("http", "/"))
     # learning numbers, Table 2 with the paper's rows, details, per eps, Table 3 and Table 1
-    assert page.tables >= 7
+    assert page.tables >= 8  # and the δ search
     text = (report / "index.html").read_text()
     assert "paper: FWM (ours)" in text and "1.27 ± 0.33" in text  # the paper's Table 2
     assert "95.0 ±0.0" in text  # the paper's Table 3
+    search = json.loads((run / "delta" / "summary.json").read_text())
+    assert "δ search" in text and f"The plan step used δ = {search['best']:g}" in text
 
 
 def test_unknown_inputs_rerun_and_a_moved_partial_output_is_made_anew(micro, tmp_path):

@@ -20,7 +20,8 @@
 #                 (TAG names the JSON: collect_warm_wide.json); POLICY_THREADS="16 1": one row
 #                 per policy thread count (collect_throughput.py --policy-threads);
 #                 TIMESTEP="0.002 0.003": one row per physics step (--timestep);
-#                 COLLECT_ENV=shapes for Shapes (TAG=shapes names its JSON)
+#                 COLLECT_ENV=shapes for Shapes (TAG=shapes names its JSON); PROFILE=1: a
+#                 cProfile of each collection beside the JSON (collect_<stage>_<TAG>-W.prof)
 #   physics       sim_throughput.py, $PHYSICS_ENVS (default cubes shapes) at $PHYSICS_WORLDS
 #                 (default 4,096 and 8,192) worlds, plain MuJoCo (all CPU threads) beside it at
 #                 4,096, in the last stage's kernel cache if any; POLICY_STEPS=K adds K
@@ -118,6 +119,7 @@ for stage in "$@"; do
           --worlds ${COLLECT_WORLDS:-8192} \
           --transitions ${COLLECT_TRANSITIONS:-204800} \
           ${POLICY_THREADS:+--policy-threads $POLICY_THREADS} ${TIMESTEP:+--timestep $TIMESTEP} \
+          ${PROFILE:+--profile "$OUT/collect_${stage}${TAG:+_$TAG}"} \
           --out "$OUT/collect_${stage}${TAG:+_$TAG}.json" ) 2>&1 | tr '\r' '\n' \
         | tee >(grep -a '^Module .*(compiled)' >"$OUT/compiled_${stage}${TAG:+_$TAG}.txt") \
         | grep --line-buffered -v '^Module \|it/s\]$' | tee -a "$OUT/session.log" ;;

@@ -66,7 +66,10 @@ something wider than a cube (two pinched blocks) lets go; for a cube it opens to
 PLACEMENT_TRIES = 200
 """Uniform candidates per block of an initial placement (:meth:`BatchedEnv.sample_placements`)."""
 PLACEMENT_CHUNK = 512
-"""Worlds whose placements are drawn together (bounds the sampler's memory to ~60 MB)."""
+"""Most whole draws (one world's candidates for every block) made and checked at once: bounds the
+sampler's memory to ~16 MB."""
+PLACEMENT_SPLITS = (0, 8, 40, PLACEMENT_TRIES)
+"""A block's candidates are checked in these runs of tries, each only where none before fits."""
 TOUCH_DIST = 0.002
 """A contact closer than this (beyond the pads' contact margin) counts as a finger touching an
 object [m]."""
@@ -201,24 +204,56 @@ def _finger_touch(
         touch[w, obj, side] = 1
 
 
-def _first_free(cand: np.ndarray, placed: np.ndarray, need: np.ndarray,
-                head: int = 8) -> np.ndarray:
-    """Index of each world's first candidate of ``cand`` (nw, tries, 2) at least ``need`` (k,)
-    from every one of its ``placed`` centres (nw, k, 2); -1 where none is. The first ``head``
-    candidates are checked first, the rest only for worlds where none of those fits."""
+def _squared_need(need: np.ndarray) -> np.ndarray:
+    """The least float64 ``t`` with ``sqrt(t) >= need``, elementwise. A correctly rounded sqrt is
+    monotone, so ``sqrt(d2) >= need`` iff ``d2 >= t``: squared distances compare bit for bit as
+    ``np.linalg.norm(d) >= need`` does."""
+    t = need * need
+    while (short := np.sqrt(t) < need).any():
+        t = np.where(short, np.nextafter(t, np.inf), t)
+    while (long := np.sqrt(np.nextafter(t, 0)) >= need).any():
+        t = np.where(long, np.nextafter(t, 0), t)
+    return t
 
-    def first(c: np.ndarray, p: np.ndarray) -> np.ndarray:
-        dx = c[:, :, None, 0] - p[:, None, :, 0]
-        dy = c[:, :, None, 1] - p[:, None, :, 1]
-        good = np.all(np.sqrt(dx * dx + dy * dy) >= need, axis=-1)  # = np.linalg.norm, bit for bit
-        return np.where(good.any(axis=1), good.argmax(axis=1), -1)
 
-    out = first(cand[:, :head], placed)
-    rest = np.flatnonzero(out < 0)
-    if rest.size and cand.shape[1] > head:
-        late = first(cand[rest, head:], placed[rest])
-        out[rest] = np.where(late >= 0, late + head, -1)
-    return out
+def _free(cx: np.ndarray, cy: np.ndarray, px: np.ndarray, py: np.ndarray, need2: np.ndarray,
+          ) -> np.ndarray:
+    """Which candidates (cx, cy), each (m, t), lie at least ``sqrt(need2)`` (k,) from every placed
+    centre (px, py), each (m, k), of their world: (m, t) bool, one placed block at a time."""
+    free = np.ones(cx.shape, bool)
+    dx, dy, far = np.empty_like(cx), np.empty_like(cy), np.empty(cx.shape, bool)
+    for p in range(px.shape[1]):
+        np.subtract(cx, px[:, p, None], out=dx)
+        np.multiply(dx, dx, out=dx)
+        np.subtract(cy, py[:, p, None], out=dy)
+        np.multiply(dy, dy, out=dy)
+        np.add(dx, dy, out=dx)  # dx*dx + dy*dy, as np.linalg.norm squares and sums
+        np.greater_equal(dx, need2[p], out=far)
+        free &= far
+    return free
+
+
+def _first_free(u: np.ndarray, rows: np.ndarray, low: np.ndarray, span: np.ndarray,
+                px: np.ndarray, py: np.ndarray, need2: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Each world ``rows`` of ``u`` (nw, tries, 2)'s first candidate ``low + span * u``
+    (``Generator.uniform``'s arithmetic) at least ``sqrt(need2)`` (k,) from every one of its placed
+    centres (px, py), each (len(rows), k): its try (-1 where none fits) and its x and y.
+    Candidates are scaled and checked one run of tries of :data:`PLACEMENT_SPLITS` at a time,
+    each run only for the worlds where none of the runs before has a fit."""
+    first, x, y = np.full(len(rows), -1), np.zeros(len(rows)), np.zeros(len(rows))
+    todo = np.arange(len(rows))  # worlds where no candidate checked so far fits
+    for a, b in zip(PLACEMENT_SPLITS[:-1], PLACEMENT_SPLITS[1:], strict=True):
+        cx = u[rows[todo], a:b, 0] * span[0] + low[0]
+        cy = u[rows[todo], a:b, 1] * span[1] + low[1]
+        free = _free(cx, cy, px[todo], py[todo], need2)
+        hit = free.argmax(axis=1)
+        fits = free[np.arange(todo.size), hit]
+        first[todo[fits]] = a + hit[fits]
+        x[todo[fits]], y[todo[fits]] = cx[fits, hit[fits]], cy[fits, hit[fits]]
+        todo = todo[~fits]
+        if not todo.size:
+            break
+    return first, x, y
 
 
 def _place(draws: np.ndarray, seps: np.ndarray, half: np.ndarray,
@@ -227,18 +262,50 @@ def _place(draws: np.ndarray, seps: np.ndarray, half: np.ndarray,
     each block's minimum separation ``seps`` (nobj,) and edge distance ``half`` (nobj, 2): the
     block centres (nw, nobj, 2) and whether every block found a free candidate (nw,)."""
     order = np.argsort(-seps, kind="stable")
-    xy = np.zeros((len(draws), len(seps), 2))
+    need2 = _squared_need(np.maximum.outer(seps[order], seps[order]))
+    px, py = np.zeros((2, len(draws), len(seps)))  # the centres in placing order
     alive = np.arange(len(draws))  # worlds whose blocks all fitted so far
     for j, i in enumerate(order):
-        low, high = WORKSPACE_LO + half[i], WORKSPACE_HI - half[i]
-        cand = low + (high - low) * draws[alive, j]  # exactly Generator.uniform(low, high)
-        first = _first_free(cand, xy[alive][:, order[:j]], np.maximum(seps[i], seps[order[:j]]))
+        low = WORKSPACE_LO + half[i]
+        first, x, y = _first_free(draws[:, j], alive, low, WORKSPACE_HI - half[i] - low,
+                                  px[alive, :j], py[alive, :j], need2[j, :j])
         fits = first >= 0
-        xy[alive[fits], i] = cand[fits, first[fits]]
         alive = alive[fits]
+        px[alive, j], py[alive, j] = x[fits], y[fits]
     ok = np.zeros(len(draws), bool)
     ok[alive] = True
+    xy = np.zeros((len(draws), len(seps), 2))
+    xy[:, order, 0], xy[:, order, 1] = px, py
     return xy, ok
+
+
+def _serve(queue: np.ndarray, placed: np.ndarray, ok: np.ndarray, xy: np.ndarray,
+           ) -> tuple[np.ndarray, int]:
+    """Hand out whole draws ``placed`` (n, nobj, 2), ``ok`` (n,) in turn to the worlds waiting in
+    ``queue`` as the pass-by-pass sampler did: each to the head of the queue, which leaves with
+    it (into ``xy``) if it fits and goes to the back if not. Returns the worlds still waiting and
+    how many draws were used (all of them unless the queue empties)."""
+    used = 0
+    while queue.size and used < len(ok):
+        k = min(queue.size, len(ok) - used)
+        fits = ok[used:used + k]
+        xy[queue[:k][fits]] = placed[used:used + k][fits]
+        queue = np.concatenate([queue[k:], queue[:k][~fits]])
+        used += k
+    return queue, used
+
+
+def _rewind(rng: np.random.Generator, state: dict, scratch: np.ndarray) -> None:
+    """Put ``rng`` back at its bit generator's ``state`` and then past as many float64 draws as
+    ``scratch`` holds (which it may overwrite), as if it had drawn only those."""
+    bits = rng.bit_generator
+    bits.state = state
+    if isinstance(bits, np.random.PCG64 | np.random.PCG64DXSM):  # one 64-bit step per float64
+        bits.advance(scratch.size)  # (which drops the buffered 32-bit half: put it back)
+        bits.state = {**bits.state, "has_uint32": state["has_uint32"],
+                      "uinteger": state["uinteger"]}
+    else:
+        rng.random(out=scratch)
 
 
 class BatchedEnv:
@@ -260,6 +327,9 @@ class BatchedEnv:
         self.nobj = len(self.kinds)
         self.sizes = block_sizes(self.kinds)
         self.rng = np.random.default_rng(config.seed)
+        self._placement_tally = np.zeros(2, int)
+        """Whole draws :meth:`sample_placements` made so far, and how many fitted every block: it
+        sizes the next batch of draws."""
         nworld = config.nworld
         self.backend = resolve_backend(config.backend, config.device)
         """The physics backend in use: ``warp`` or ``mujoco``."""
@@ -325,23 +395,30 @@ class BatchedEnv:
         documented minimum centre separations. Each block in turn (widest separation first)
         takes the first of :data:`PLACEMENT_TRIES` uniform candidates that keeps its distance
         from the blocks already placed; a world where some block finds none is drawn again
-        whole. All worlds are drawn at once (Shapes, with 8 blocks, needs ~40 whole draws per
-        world), each world's candidates from one contiguous run of the random stream, so a
-        batch where no world is drawn again (Cubes) gets the placements of a world-by-world
-        loop.
+        whole (Shapes, with 8 blocks, needs ~50 whole draws per world). The result is that of
+        drawing pass by pass: every waiting world in turn gets the next contiguous run of the
+        random stream, (nobj, tries, 2) uniforms, and the worlds where a block finds no room wait
+        for the next pass, so a batch where no world is drawn again (Cubes) gets the placements
+        of a world-by-world loop. Whole draws are made and checked up to
+        :data:`PLACEMENT_CHUNK` at a time, ahead of the pass they fall in (as many as the worlds
+        waiting are expected to need, from the fit rate so far); the stream is then wound back
+        to just past the draws used, so the speculation changes nothing.
         """
         xy = np.empty((nworld, self.nobj, 2))
         seps = np.array([BLOCK_SPECS[k].min_separation for k in self.kinds])
         half = self._placement_half_extents()
-        pending = np.arange(nworld)
-        while pending.size:
-            redraw = []
-            for chunk in np.array_split(pending, -(-pending.size // PLACEMENT_CHUNK)):
-                draws = self.rng.random((chunk.size, self.nobj, PLACEMENT_TRIES, 2))
-                placed, ok = _place(draws, seps, half)
-                xy[chunk[ok]] = placed[ok]
-                redraw.append(chunk[~ok])
-            pending = np.concatenate(redraw)
+        queue = np.arange(nworld)  # the worlds waiting for a whole draw, in the order they get one
+        buffer = np.empty((PLACEMENT_CHUNK, self.nobj, PLACEMENT_TRIES, 2))
+        while queue.size:
+            drawn, placed = self._placement_tally
+            n = min(PLACEMENT_CHUNK, int(np.ceil(queue.size * (drawn + 1) / (placed + 1))))
+            state = self.rng.bit_generator.state
+            draws = self.rng.random(out=buffer[:n])
+            block_xy, ok = _place(draws, seps, half)
+            self._placement_tally += n, ok.sum()
+            queue, used = _serve(queue, block_xy, ok, xy)
+            if used < n:
+                _rewind(self.rng, state, draws[:used])
         yaw = self.rng.uniform(0, 2 * np.pi, (nworld, self.nobj)) if self.config.random_yaw \
             else np.zeros((nworld, self.nobj))
         out = np.zeros((nworld, self.nobj, 7))

@@ -12,7 +12,7 @@ import warp as wp
 
 from sim import ik
 from sim.blocks import BLOCK_SPECS, WORKSPACE_X, WORKSPACE_Y
-from sim.env import PLACEMENT_TRIES, BatchedEnv, EnvConfig, held_objects
+from sim.env import PLACEMENT_TRIES, BatchedEnv, EnvConfig, _squared_need, held_objects
 from sim.scene import HOME_QPOS, TOOL_OFFSET, build_model, default_config
 
 
@@ -214,6 +214,58 @@ def test_cubes_placements_equal_the_world_by_world_sampler():
         reference = _placements_world_by_world(env, 600)
         env.rng = np.random.default_rng(seed)
         np.testing.assert_array_equal(env.sample_placements(600), reference)
+
+
+def _placements_pass_by_pass(env: BatchedEnv, nworld: int) -> np.ndarray:
+    """The sampler before it drew ahead: each pass gives every waiting world, in turn, one whole
+    draw; the worlds where a block finds no free candidate wait for the next pass."""
+    seps = np.array([BLOCK_SPECS[k].min_separation for k in env.kinds])
+    half = env._placement_half_extents()
+    lo, hi = np.array([WORKSPACE_X[0], WORKSPACE_Y[0]]), np.array([WORKSPACE_X[1], WORKSPACE_Y[1]])
+    order = np.argsort(-seps, kind="stable")
+    xy = np.zeros((nworld, env.nobj, 2))
+    waiting = list(range(nworld))
+    while waiting:
+        draws = env.rng.random((len(waiting), env.nobj, PLACEMENT_TRIES, 2))
+        failed = []
+        for w, draw in zip(waiting, draws, strict=True):
+            for j, i in enumerate(order):
+                cand = lo + half[i] + (hi - half[i] - (lo + half[i])) * draw[j]
+                dist = np.linalg.norm(cand[:, None] - xy[w, order[:j]][None], axis=-1)
+                good = np.all(dist >= np.maximum(seps[i], seps[order[:j]]), axis=1)
+                if not good.any():
+                    failed.append(w)
+                    break
+                xy[w, i] = cand[np.argmax(good)]
+        waiting = failed
+    return xy
+
+
+@pytest.mark.parametrize("bits", [np.random.PCG64, np.random.PCG64DXSM, np.random.MT19937])
+def test_shapes_placements_equal_the_pass_by_pass_sampler(bits):
+    """Drawing ahead (and winding the stream back to the draws used) keeps every placement and
+    the stream after it, for calls of any size: one world, a few, more than a batch needs."""
+    env = BatchedEnv(EnvConfig(env="shapes", nworld=1))
+    for seed, nworld in enumerate((1, 3, 1, 12)):
+        env.rng = np.random.Generator(bits(seed))
+        env.rng.integers(2**16)  # a buffered 32-bit half the wind-back must keep
+        reference = _placements_pass_by_pass(env, nworld)
+        after = env.rng.integers(2**16, size=2), env.rng.random()
+        env.rng = np.random.Generator(bits(seed))
+        env.rng.integers(2**16)
+        np.testing.assert_array_equal(env.sample_placements(nworld)[..., :2], reference)
+        assert env.rng.integers(2**16, size=2).tolist() == after[0].tolist()
+        assert env.rng.random() == after[1]
+
+
+def test_squared_needs_compare_like_the_norm():
+    """``d2 >= _squared_need(need)`` iff ``sqrt(d2) >= need``, at the float64 neighbours of the
+    threshold too."""
+    need = np.concatenate([[0.072, 0.102], np.random.default_rng(0).uniform(0.01, 0.2, 1000)])
+    t = _squared_need(need)
+    for d2 in (t, np.nextafter(t, 0), np.nextafter(np.nextafter(t, 0), 0), np.nextafter(t, 1)):
+        np.testing.assert_array_equal(d2 >= t, np.sqrt(d2) >= need)
+    assert (np.sqrt(t) >= need).all() and (np.sqrt(np.nextafter(t, 0)) < need).all()
 
 
 @pytest.mark.parametrize("random_yaw", [False, True])

@@ -38,7 +38,8 @@
 #                 (solver_sweep.py), alone
 #   ccd-experts-bg  the same variants' optimal expert on the 16 Shapes tasks x $EPISODES, in
 #                 the background (correctness only: it may share the GPU)
-#   pipeline-bg   fwm pipeline --preset cubes-paper (+ $OVERRIDES) in the background
+#   pipeline-bg   fwm pipeline --preset cubes-paper (+ $OVERRIDES $MORE_OVERRIDES) in the
+#                 background
 #   wait-collect  wait until the pipeline's collect step has finished
 #   experts-bg    optimal expert, 21 tasks x $EPISODES episodes, on MJWarp (solver_sweep.py;
 #                 $EXPERT_VARIANTS, default fast, e.g. "fast dt3"), in the background (its
@@ -64,6 +65,7 @@ OVERRIDES=${OVERRIDES:-collect.worlds=10240 collect.transitions=204800 train.ens
   train.epochs=20 train.lr=5e-4 evaluate.episodes=64 evaluate.examples=200 evaluate.worlds=512
   plan.episodes=20 plan.worlds=100 plan.failed_pick_radius=0.02
   plan.memory_budget=17179869184}  # the preset (v3) trains in TF32, compiled
+OVERRIDES="$OVERRIDES ${MORE_OVERRIDES:-}"  # MORE_OVERRIDES: added to the default (or given) ones
 OVERRIDES=${OVERRIDES//$'\n'/ }  # one line: bg pastes it into a bash -c script
 log() { echo "[$(date +%T)] $*" | tee -a "$OUT/session.log"; }
 step() { grep -a '^\[[0-9]/[0-9]\]\|^preset' $Q/pipeline.log 2>/dev/null | tail -1; }

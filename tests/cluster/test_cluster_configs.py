@@ -100,6 +100,18 @@ def test_kuberay_rayjob_has_a_gpu_worker_group_token_auth_and_this_ray():
         assert (mount["name"], mount["mountPath"]) == (volume["name"], "/mnt/fwm")
 
 
+def _flatten(steps: dict) -> dict:
+    """Step configs by name, a step made of several configs (``delta``: its search and the
+    plan it runs) as one entry per part (``delta.search``, ``delta.plan``)."""
+    flat = {}
+    for name, step in steps.items():
+        if "out" in step:
+            flat[name] = step
+        else:
+            flat.update({f"{name}.{part}": sub for part, sub in step.items()})
+    return flat
+
+
 def test_kuberay_entrypoint_is_the_cluster_preset_on_its_gpus_and_the_shared_volume(capsys):
     """The entrypoint as fwm resolves it (``--print-config``, which writes nothing): every
     step that fans out runs one worker per GPU of the worker group on the cluster the job runs
@@ -110,12 +122,12 @@ def test_kuberay_entrypoint_is_the_cluster_preset_on_its_gpus_and_the_shared_vol
     argv = shlex.split(spec["entrypoint"])
     assert argv[:4] == ["fwm", "pipeline", "--preset", "cluster"]
     assert main([*argv[1:], "--print-config"]) == 0
-    steps = json.loads(capsys.readouterr().out)["steps"]
+    steps = _flatten(json.loads(capsys.readouterr().out)["steps"])
     (group,) = spec["rayClusterSpec"]["workerGroupSpecs"]
     (worker,) = group["template"]["spec"]["containers"]
     gpus = group["replicas"] * int(worker["resources"]["limits"]["nvidia.com/gpu"])
     fan_out = [name for name, step in steps.items() if "workers" in step]
-    assert {"collect", "train", "plan"} <= set(fan_out)
+    assert {"collect", "train", "plan", "delta.plan"} <= set(fan_out)
     for name in fan_out:
         step = steps[name]
         assert (step["address"], step["device"], step["workers"]) == ("auto", "cuda", gpus), name

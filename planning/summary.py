@@ -61,15 +61,14 @@ def task_summary(split: str, episodes: list[dict]) -> dict:
     planned = [e for e in episodes if e["reason"] != "no_goal"]
     wins = [e for e in planned if e["success"]]
     reasons = Counter(e["reason"] for e in episodes)
+    disagreement = [d for e in planned for d in e.get("disagreement", [])]
     return dict(split=split, episodes=len(planned), successes=len(wins),
                 success=len(wins) / len(planned) if planned else None,
                 interval=wilson(len(wins), len(planned)),
                 actions_per_success=float(np.mean([e["actions"] for e in wins])) if wins
                 else None,
                 reasons={r: reasons.get(r, 0) for r in REASONS},
-                mean_disagreement=float(np.mean([d for e in planned
-                                                 for d in e.get("disagreement", [])]))
-                if planned else None,
+                mean_disagreement=float(np.mean(disagreement)) if disagreement else None,
                 mean_repeated_actions=float(np.mean([repeated_actions(e.get("chosen", []))
                                                      for e in planned])) if planned else None,
                 episodes_with_blocks_outside=sum(

@@ -247,7 +247,9 @@ def test_task_summary_counts_episodes_ending_with_blocks_outside_the_workspace()
     no_goal = dict(task="t", success=False, reason="no_goal")
     assert [blocks_outside(e) for e in (inside, outside, no_goal)] == [0, 2, 0]
     episodes = [outside, inside, no_goal]
-    assert task_summary("train", episodes)["episodes_with_blocks_outside"] == 1
+    summary = task_summary("train", episodes)
+    assert summary["episodes_with_blocks_outside"] == 1
+    assert summary["mean_disagreement"] is None  # no decision recorded: nothing, not NaN
 
 
 def test_planner_excludes_its_failed_picks_until_a_pick_succeeds() -> None:

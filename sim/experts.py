@@ -19,7 +19,8 @@ offset from the pick point.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import copy
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -123,11 +124,6 @@ class _Plan:
     flip: np.ndarray
     targets: np.ndarray  # (P, 3)
     slots: np.ndarray  # (P,) object slot of each part
-    placed: np.ndarray = field(default=None)  # (P,) bool: was in place at some step
-
-    def __post_init__(self):
-        if self.placed is None:
-            self.placed = np.zeros(len(self.slots), dtype=bool)
 
 
 class OptimalExpert:
@@ -155,8 +151,10 @@ class OptimalExpert:
     at an empty spot (a no-op).
 
     The candidate sites of all worlds that (re)plan in a step are scored together with torch on
-    ``device`` (the env's device: thousands of worlds' sites at once on a GPU); the choice among
-    the best sites and everything else runs per world in numpy, in world order.
+    ``device`` (the env's device: thousands of worlds' sites at once on a GPU). Tracking the
+    plans and choosing the actions run for all worlds at once in numpy; what draws from ``rng``
+    (a site among the best, a free spot) and a new plan's first action run per world, in world
+    order, so the draws follow the world-by-world order of the loop this replaced.
     """
 
     def __init__(self, task: Task, kinds, nworld: int, rng: np.random.Generator,
@@ -191,6 +189,9 @@ class OptimalExpert:
         self._kind_match_t = torch.as_tensor(self._kind_match, device=self.device)
         self._grid_targets_t = torch.as_tensor(self._grid_targets, **t)
         self.plans: list[_Plan | None] = [None] * self.nworld
+        self._placed = np.zeros((self.nworld, task.nparts), dtype=bool)
+        """(W, P) the parts in place at the last step (a plan whose part leaves its place is
+        re-planned)."""
         self._prev_pos = np.zeros((self.nworld, self.nobj, 3))
         self._prev_held = np.zeros((self.nworld, self.nobj), dtype=bool)
         self._prev_action = np.zeros((self.nworld, 2))
@@ -215,45 +216,89 @@ class OptimalExpert:
         he = world_half_extents(self.kinds, quat)
         up = upright(self.kinds, quat)
         self._update_dy(pos, held)
-        # Worlds without a plan, or whose placed part moved, plan now: their sites are scored
-        # together (the expensive part), then each world acts in turn as before.
-        tracked, replan = {}, []
-        for w in range(self.nworld):
-            plan = self.plans[w]
-            if plan is not None:
-                tracked[w] = self._track(plan, pos[w], he[w], up[w], held[w])
-                if not np.any(plan.placed & ~tracked[w][1]):
-                    continue
-            replan.append(w)
-        scored = self._score_sites(replan, pos, he, up, held)
-        out = np.empty((self.nworld, 2))
-        for w in range(self.nworld):
-            out[w] = self._act_one(w, pos[w], he[w], up[w], held[w], scored.get(w),
-                                   tracked.get(w))
-        out = np.clip(out, WORKSPACE_LO, WORKSPACE_HI)
+        # Every world's plan is tracked and acted on at once; worlds without a plan, or whose
+        # placed part moved, plan now (their sites scored together, the expensive part).
+        targets = np.zeros((self.nworld, self.task.nparts, 3))
+        slots = np.zeros((self.nworld, self.task.nparts), dtype=np.int64)
+        planned = np.array([p is not None for p in self.plans])
+        for w in np.flatnonzero(planned):
+            targets[w], slots[w] = self.plans[w].targets, self.plans[w].slots
+        state = pos, he, up, held
+        tracked, in_place = self._track(targets, slots, *state)
+        replan = ~planned | np.any(self._placed & ~in_place, axis=1)
+        decision = self._decide(tracked, slots, in_place, pos, he, held)
+        xy, free, free_half, exclude = decision
+        scored = self._score_sites(np.flatnonzero(replan).tolist(), *state)
+        start, order, alone = 0, np.flatnonzero(replan | free), False
+        while start < len(order):  # draws in world order; see _draw_in_order
+            start = self._draw_in_order(order, start, alone, replan, scored, state, targets,
+                                        slots, tracked, in_place, decision)
+            alone = True
+        holding = held.any(axis=1)
+        xy[holding, 1] -= self._dy[holding]  # a place: the held object's offset from its pick
+        out = np.clip(xy, WORKSPACE_LO, WORKSPACE_HI)
+        self._placed = in_place
         self._prev_pos = pos.copy()
         self._prev_held = held.copy()
         self._prev_action = out.copy()
         self._has_prev[:] = True
         return out
 
+    def _draw_in_order(self, order, start, alone, replan, scored, state, targets, slots,
+                       tracked, in_place, decision) -> int:
+        """Plan the worlds of ``order[start:]`` that re-plan and put down at free spots those
+        that do, drawing from ``rng`` in world order, as a world-by-world loop would (arrays
+        updated in place). Whether a new plan's first action is a free spot is known only once
+        it is tracked; a world holding something, or every world when ``alone``, is tracked on
+        its own at once, the others together afterwards. An empty hand rarely goes to a free
+        spot at once (only when the new plan's structure stands already); where one does, its
+        draw belongs right after its plan's, so the draws after it are undone: returns where to
+        go on, with ``alone`` (``len(order)`` when done)."""
+        pos, he, up, held = state
+        xy, free, free_half, exclude = decision
+        arrays = state, targets, slots, tracked, in_place, decision
+        drawn = {}
+        for j in range(start, len(order)):
+            w = order[j]
+            if replan[w]:
+                plan = self.plans[w] = self._plan(w, pos[w], he[w], up[w], held[w], scored[w])
+                targets[w], slots[w] = plan.targets, plan.slots
+                if not (alone or held[w].any()):
+                    drawn[w] = j, copy.deepcopy(self.rng.bit_generator.state)
+                    continue
+                self._first_action(np.array([w]), *arrays)
+            if free[w]:
+                xy[w] = self._free_spot(free_half[w], pos[w], he[w], held[w], targets[w],
+                                        exclude[w])
+        if not drawn:
+            return len(order)
+        new = np.array(list(drawn))
+        self._first_action(new, *arrays)
+        if not free[new].any():
+            return len(order)
+        w = new[free[new]][0]
+        j, self.rng.bit_generator.state = drawn[w]
+        xy[w] = self._free_spot(free_half[w], pos[w], he[w], held[w], targets[w], exclude[w])
+        return j + 1
+
+    def _first_action(self, new, state, targets, slots, tracked, in_place, decision) -> None:
+        """Track the new plans of the worlds ``new`` and decide their actions (into the
+        arrays of :meth:`act`)."""
+        pos, he, up, held = (x[new] for x in state)
+        tracked[new], in_place[new] = self._track(targets[new], slots[new], pos, he, up, held)
+        for x, y in zip(decision, self._decide(tracked[new], slots[new], in_place[new], pos,
+                                               he, held), strict=True):
+            x[new] = y
+
     # ---------------------------------------------------------------------------------------
     def _update_dy(self, pos, held):
         now = held.any(axis=1)
         picked = self._has_prev & ~self._prev_held.any(axis=1) & now
-        for w in np.flatnonzero(picked):
-            k = int(np.flatnonzero(held[w])[0])
-            self._dy[w] = self._prev_pos[w, k, 1] - self._prev_action[w, 1]
+        k = held[picked].argmax(axis=1)  # the first held object
+        self._dy[picked] = self._prev_pos[picked, k, 1] - self._prev_action[picked, 1]
         fresh = now & ~self._has_prev
         self._dy[fresh] = 0.0
         self._dy[~now] = 0.0
-
-    def _blockers(self, targets, pos, he, exclude):
-        """(C, P, N) bool: object n intrudes into part p's (expanded) target volume."""
-        half = self._part_half.copy()
-        half[:, :2] += CLEAR_XY
-        return _intrudes(_planes(targets[..., None, :], -1), _planes(half[:, None, :], -1),
-                         _planes(pos[None, None], -1), _planes(he[None, None], -1)) & ~exclude
 
     def _match(self, targets, pos, up, held, tol=IN_PLACE_XY):
         """(C, P, N) bool: object n sits in place as part p."""
@@ -370,52 +415,82 @@ class OptimalExpert:
             used[n] = True
         return _Plan(sites[c], flips[c], tgt, slots)
 
-    def _track(self, plan, pos, he, up, held):
-        """Adjusted targets (P, 3) and in-place flags (P,), part by part in build order.
+    def _track(self, targets, slots, pos, he, up, held):
+        """Adjusted targets (W, P, 3) and in-place flags (W, P) of the plans ``targets``
+        (W, P, 3), ``slots`` (W, P) in the states ``pos``, ``he`` (W, N, 3), ``up``, ``held``
+        (W, N), part by part in build order.
 
         A part's target follows the actual positions of its supports (once they are in place),
         and is pushed clear of placed neighbours on its own level that would overlap it.
         """
-        targets = plan.targets.copy()
-        in_place = np.zeros(len(plan.slots), dtype=bool)
-        parts = self.task.parts
-        done: list[int] = []
-        for p in self._order:
-            t = targets[p]
-            sup = list(parts[p].support)
-            if sup and in_place[sup].all():
-                shift = pos[plan.slots[sup], :2] - targets[sup, :2]
-                t[:2] += shift.mean(axis=0)
-            half = self._part_half[p]
-            for q in done:
-                n = plan.slots[q]
-                if abs(pos[n, 2] - t[2]) > IN_PLACE_Z:
+        targets = targets.copy()
+        w = np.arange(len(targets))
+        in_place = np.zeros(slots.shape, dtype=bool)
+        for i, p in enumerate(self._order):
+            t = targets[:, p]  # a view: the pushes below move the target itself
+            sup = list(self.task.parts[p].support)
+            on = in_place[:, sup].all(axis=1) if sup else None
+            if sup and on.any():
+                shift = pos[w[on, None], slots[on][:, sup], :2] - targets[on][:, sup, :2]
+                t[on, :2] += shift.mean(axis=1)
+            for q in self._order[:i]:  # the parts in place before it, in build order
+                if not in_place[:, q].any():
                     continue
-                d = t[:2] - pos[n, :2]
-                need = half[:2] + he[n, :2] + 0.001 - np.abs(d)
-                if np.all(need > 0):  # overlapping: push along the axis needing the least
-                    ax = int(np.argmin(need))
-                    t[ax] += np.copysign(need[ax], d[ax] if d[ax] != 0 else 1.0)
-            n = plan.slots[p]
-            in_place[p] = bool(
-                up[n]
-                and not held[n]
-                and np.linalg.norm(pos[n, :2] - t[:2]) <= IN_PLACE_XY
-                and abs(pos[n, 2] - t[2]) <= IN_PLACE_Z
-            )
-            if in_place[p]:
-                done.append(int(p))
+                o, oh = pos[w, slots[:, q]], he[w, slots[:, q]]
+                d = t[:, :2] - o[:, :2]
+                need = self._part_half[p, :2] + oh[:, :2] + 0.001 - np.abs(d)
+                push = in_place[:, q] & (np.abs(o[:, 2] - t[:, 2]) <= IN_PLACE_Z) & \
+                    np.all(need > 0, axis=1)  # overlapping: push along the axis needing least
+                ax = np.argmin(need, axis=1)
+                step = np.copysign(need[w, ax], np.where(d[w, ax] != 0, d[w, ax], 1.0))
+                t[push, ax[push]] += step[push]
+            n = slots[:, p]
+            d = pos[w, n, :2] - t[:, :2]
+            in_place[:, p] = (up[w, n] & ~held[w, n]
+                              & (np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) <= IN_PLACE_XY)
+                              & (np.abs(pos[w, n, 2] - t[:, 2]) <= IN_PLACE_Z))
         return targets, in_place
 
-    def _occupants(self, plan, targets, p, pos, he, held, in_place):
-        excl = held.copy()
-        excl[plan.slots[in_place]] = True
-        return np.flatnonzero(
-            self._blockers(targets[None, p : p + 1], pos, he, excl[None, None, :])[0, 0]
-        )
+    def _occupied(self, targets, slots, in_place, pos, he, held, p):
+        """(W, N) bool: foreign objects in the (expanded) volume of part ``p`` (W,) at
+        ``targets`` (W, P, 3); the held objects and those in place as parts are not foreign."""
+        w = np.arange(len(targets))
+        mine = held.copy()
+        rows, parts = np.nonzero(in_place)
+        mine[rows, slots[rows, parts]] = True
+        half = self._part_half[p].copy()
+        half[:, :2] += CLEAR_XY
+        t = targets[w, p]
+        return _intrudes(_planes(t[:, None, :], -1), _planes(half[:, None, :], -1),
+                         _planes(pos, -1), _planes(he, -1)) & ~mine
 
-    def _free_spot(self, w, obj_half, pos, he, held, plan, exclude=-1):
-        """A spot for an object of half size ``obj_half`` away from objects and the site."""
+    def _decide(self, targets, slots, in_place, pos, he, held):
+        """Each world's next action from its tracked plan (arrays as :meth:`_track`'s, W
+        worlds): ``(xy (W, 2), free (W,), half (W, 3), exclude (W,))``, where ``free`` marks the
+        worlds that put something down (or, finished, pick at) a free spot for an object of
+        half size ``half`` other than ``exclude`` (-1: none) instead of ``xy``.
+
+        Holding the next part's object with its target clear: place it there; holding anything
+        else: a free spot; hand empty: pick the highest object occupying the next target, else
+        the next part's object; every part in place: a free spot (a no-op pick)."""
+        w = np.arange(len(targets))
+        todo = ~in_place[:, self._order]
+        nxt = self._order[todo.argmax(axis=1)]  # the first part not in place
+        building = todo.any(axis=1)
+        holding, k = held.any(axis=1), held.argmax(axis=1)  # k: the first held object
+        occupied = self._occupied(targets, slots, in_place, pos, he, held, nxt)
+        clear = ~occupied.any(axis=1)
+        place = holding & building & (slots[w, nxt] == k) & clear
+        free = holding & ~place | ~holding & ~building
+        top = np.where(occupied, pos[..., 2] + he[..., 2], -np.inf).argmax(axis=1)
+        pick = np.where(clear, slots[w, nxt], top)
+        xy = np.where(place[:, None], targets[w, nxt, :2], pos[w, pick, :2])
+        half = np.where(holding[:, None], self._obj_half[k], 0.015)
+        return xy, free, half, np.where(holding, k, -1)
+
+    def _free_spot(self, obj_half, pos, he, held, targets, exclude=-1):
+        """A spot for an object of half size ``obj_half`` away from objects and from the site
+        of the plan ``targets`` (P, 3)."""
         lo = WORKSPACE_LO + SITE_MARGIN + obj_half[:2]
         hi = WORKSPACE_HI - SITE_MARGIN - obj_half[:2]
         g = self._grid
@@ -423,52 +498,22 @@ class OptimalExpert:
         others = ~held
         if exclude >= 0:
             others[exclude] = False
-        o, oh = pos[others, :2], he[others, :2]
-        gap = np.abs(g[:, None, :] - o[None]) - (obj_half[None, None, :2] + oh[None])
-        clear_obj = gap.max(axis=-1).min(axis=-1, initial=1.0)  # Chebyshev gap to the nearest
-        if plan is not None:  # along x, also room for the pads when it is picked up again
-            need = np.array([max(AWAY_CLEAR, PAD_ZONE_X[1] + PAD_MARGIN - obj_half[0]),
-                             AWAY_CLEAR])
-            t, th = plan.targets[:, :2], self._part_half[:, :2]
-            gp = np.abs(g[:, None, :] - t[None]) - (obj_half[None, None, :2] + th[None])
-            clear_site = (gp - need).max(axis=-1).min(axis=-1)
-        else:
-            clear_site = np.full(len(g), 1.0)
+        o, oh = pos[others], he[others]
+        gap = [np.abs(g[:, None, i] - o[None, :, i]) - (obj_half[i] + oh[None, :, i])
+               for i in (0, 1)]
+        clear_obj = np.maximum(*gap).min(axis=-1, initial=1.0)  # Chebyshev gap to the nearest
+        # along x, also room for the pads when it is picked up again
+        need = (max(AWAY_CLEAR, PAD_ZONE_X[1] + PAD_MARGIN - obj_half[0]), AWAY_CLEAR)
+        th = self._part_half
+        gap = [np.abs(g[:, None, i] - targets[None, :, i]) - (obj_half[i] + th[None, :, i])
+               - need[i] for i in (0, 1)]
+        clear_site = np.maximum(*gap).min(axis=-1)
         clear_obj = clear_obj - AWAY_CLEAR
         free = (clear_obj >= 0) & (clear_site >= 0)
         if free.any():
             cand = np.flatnonzero(free)
             return g[int(self.rng.choice(cand))]
         return g[int(np.argmax(np.minimum(clear_obj, clear_site)))]
-
-    def _act_one(self, w, pos, he, up, held, scored, tracked) -> np.ndarray:
-        """World ``w``'s action; ``scored`` (its scored sites) when it must plan, else
-        ``tracked`` (its plan's targets and in-place flags)."""
-        if scored is not None:
-            plan = self._plan(w, pos, he, up, held, scored)
-            targets, in_place = self._track(plan, pos, he, up, held)
-        else:
-            plan = self.plans[w]
-            targets, in_place = tracked
-        plan.placed |= in_place
-        self.plans[w] = plan
-        todo = [int(p) for p in self._order if not in_place[p]]
-        nxt = todo[0] if todo else None
-        hand = np.flatnonzero(held)
-        dy = np.array([0.0, self._dy[w]])
-        if hand.size:
-            k = int(hand[0])
-            if nxt is not None and plan.slots[nxt] == k:
-                if self._occupants(plan, targets, nxt, pos, he, held, in_place).size == 0:
-                    return targets[nxt, :2] - dy
-            return self._free_spot(w, self._obj_half[k], pos, he, held, plan, exclude=k) - dy
-        if nxt is None:
-            return self._free_spot(w, np.full(3, 0.015), pos, he, held, plan)
-        occ = self._occupants(plan, targets, nxt, pos, he, held, in_place)
-        if occ.size:
-            top = occ[np.argmax(pos[occ, 2] + he[occ, 2])]
-            return pos[top, :2].copy()
-        return pos[plan.slots[nxt], :2].copy()
 
 
 class CubesDataPolicy:

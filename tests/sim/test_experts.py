@@ -284,3 +284,38 @@ def test_reset_clears_plans():
     assert all(p is not None for p in expert.plans)
     expert.reset(np.array([True, False, True]))
     assert expert.plans[0] is None and expert.plans[1] is not None and expert.plans[2] is None
+
+
+def test_worlds_acting_together_draw_as_each_world_alone_in_turn():
+    """The expert acts for all worlds at once, yet its draws (a site, a free spot) follow world
+    order: W worlds together choose what W one-world experts sharing the generator choose when
+    they act in turn. The experts start without plans on states where some structures stand
+    already (a new plan's first action is then a free spot, so the draws after it are redone)
+    and some hands hold the roof."""
+    task = get_task("shapes", "1l1l2r")
+    kinds = BLOCK_SETS["shapes"]
+    nworld, roof = 12, len(kinds) - 1
+    sim = KinematicSim(kinds, random_placement(kinds, nworld, np.random.default_rng(3)))
+    builder = OptimalExpert(task, kinds, nworld, np.random.default_rng(1))
+    for _ in range(4):
+        sim.step(builder.act(*sim.state()))
+    built = goal_reached(task, kinds, *sim.state())
+    assert 0 < built.sum() < nworld
+    hold = ~built & ~sim.held.any(axis=1) & (np.arange(nworld) % 2 == 0)
+    sim.held[hold, roof] = True
+    sim.pos[hold, roof, 2] = HELD_Z
+    together = OptimalExpert(task, kinds, nworld, np.random.default_rng(11))
+    shared = np.random.default_rng(11)
+    alone = [OptimalExpert(task, kinds, 1, shared) for _ in range(nworld)]
+    redone = []
+    draw = together._draw_in_order
+    together._draw_in_order = lambda order, start, *a: redone.append(start) or draw(order,
+                                                                                    start, *a)
+    for _ in range(6):
+        pos, quat, held = sim.state()
+        a = together.act(pos, quat, held)
+        b = np.concatenate([e.act(pos[w:w + 1], quat[w:w + 1], held[w:w + 1])
+                            for w, e in enumerate(alone)])
+        np.testing.assert_array_equal(a, b)
+        sim.step(a)
+    assert any(start > 0 for start in redone)  # the redo after a new plan's free spot ran

@@ -189,6 +189,10 @@ class OptimalExpert:
         self._kind_match_t = torch.as_tensor(self._kind_match, device=self.device)
         self._grid_targets_t = torch.as_tensor(self._grid_targets, **t)
         self.plans: list[_Plan | None] = [None] * self.nworld
+        self._targets = np.zeros((self.nworld, task.nparts, 3))
+        self._slots = np.zeros((self.nworld, task.nparts), dtype=np.int64)
+        """Every world's plan as arrays (W, P, 3) and (W, P), what ``plans`` holds (stale where
+        a world has no plan)."""
         self._placed = np.zeros((self.nworld, task.nparts), dtype=bool)
         """(W, P) the parts in place at the last step (a plan whose part leaves its place is
         re-planned)."""
@@ -218,11 +222,8 @@ class OptimalExpert:
         self._update_dy(pos, held)
         # Every world's plan is tracked and acted on at once; worlds without a plan, or whose
         # placed part moved, plan now (their sites scored together, the expensive part).
-        targets = np.zeros((self.nworld, self.task.nparts, 3))
-        slots = np.zeros((self.nworld, self.task.nparts), dtype=np.int64)
+        targets, slots = self._targets, self._slots  # a new plan is written into both
         planned = np.array([p is not None for p in self.plans])
-        for w in np.flatnonzero(planned):
-            targets[w], slots[w] = self.plans[w].targets, self.plans[w].slots
         state = pos, he, up, held
         tracked, in_place = self._track(targets, slots, *state)
         replan = ~planned | np.any(self._placed & ~in_place, axis=1)

@@ -11,10 +11,10 @@ evaluation episodes and ranking sets, and the evaluation), ``[delta]``
 (:class:`planning.delta.DeltaConfig`: the δ grid search before planning), ``[plan]``
 (:class:`planning.evaluate.PlanConfig`) and ``[report]`` (:class:`ReportSettings`).
 
-Overrides ``section.key=value`` (value in TOML syntax; a bare word is a string, ``a,b`` a list,
-``none`` clears an optional setting; ``train.model.latent_dim=16`` sets a model field) are
-checked against the section's dataclass like the preset's own values: an unknown section or
-key, a key the pipeline sets itself (:data:`WIRED`) or a value of the wrong type is a
+Overrides ``section.key=value`` (value in TOML syntax; a bare word is a string, ``a,b`` a list of
+such values, ``none`` clears an optional setting; ``train.model.latent_dim=16`` sets a model
+field) are checked against the section's dataclass like the preset's own values: an unknown
+section or key, a key the pipeline sets itself (:data:`WIRED`) or a value of the wrong type is a
 :class:`sim.config.ConfigError` naming it. :func:`resolve` turns the merged settings into one
 config per step (:func:`step_configs`), validated by each library before anything runs.
 """
@@ -153,7 +153,7 @@ def coerce(tp: Any, value: Any, where: str) -> Any:
     if origin is tuple:
         item = typing.get_args(base)[0]
         if isinstance(value, str):
-            value = [v for v in value.split(",") if v]
+            value = [_value(v) for v in value.split(",") if v]
         items = value if isinstance(value, list | tuple) else [value]
         return tuple(coerce(item, v, where) for v in items)
     if base is dict or origin is dict:
@@ -211,11 +211,15 @@ def parse_override(text: str) -> tuple[str, Any]:
     """``section.key=value`` → (path, value); the value in TOML syntax, else a plain string."""
     path, sep, raw = text.partition("=")
     require(bool(sep) and bool(path.strip()), f"override {text!r} must be section.key=value")
+    return path.strip(), _value(raw)
+
+
+def _value(raw: str) -> Any:
+    """``raw`` as a TOML value, else the plain string (``0.02`` → 0.02, ``wall`` → 'wall')."""
     try:
-        value = tomllib.loads(f"v = {raw}")["v"]
+        return tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
-        value = raw.strip()
-    return path.strip(), value
+        return raw.strip()
 
 
 # ------------------------------------------------------------------------------ presets

@@ -70,6 +70,13 @@ def test_overrides_are_typed_and_reach_their_step(tmp_path):
     assert json.loads(json.dumps(resolved))["steps"]["train"]["epochs"] == 3
 
 
+def test_list_items_are_toml_values(tmp_path):
+    steps = resolve(load_preset("tiny", ["delta.deltas=0.02,0.05", "plan.tasks=stack4,wall"]),
+                    tmp_path / "run")
+    assert steps["delta"].search.deltas == (0.02, 0.05)
+    assert steps["plan"].tasks == ("stack4", "wall")
+
+
 @pytest.mark.parametrize(
     ("overrides", "needle"),
     [

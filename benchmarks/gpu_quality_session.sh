@@ -50,6 +50,12 @@
 #                 failed-pick memory 0.02 m, one process per δ side by side (success rates
 #                 only: they share the GPU). The pipeline (preset v3) runs its own search
 #                 (0.02 0.05 0.1 0.175) before its plan step; this stage tries other δ beside it
+#   table3        issue 13's Table 3 beside the pipeline's plan step (all members, FWM-H): FWM-H
+#                 with the first $T3_MEMBERS (default "1 10") members, then FWM-L² with all
+#                 (T3_L2=0: not); $T3_EPISODES (default 20) episodes per Cubes task, train and
+#                 zero-shot, on a $T3_GRID (default 100) grid, δ from the run's planning.json; a
+#                 run starts only while $DEADLINE leaves 90 s; then `fwm plan-report` over the
+#                 pipeline's plan and these into $OUT/table3
 #   wait          wait for the pipeline (and the -bg experts, if started) until they end or the call
 #                 has run $DEADLINE s
 # Progress is timestamped in session.log; the pipeline's log and small outputs are copied beside
@@ -177,6 +183,22 @@ for stage in "$@"; do
           --runs $Q/delta_runs >"$Q/delta_$d.log" 2>&1 &
       done
       wait; for d in ${DELTAS:-0.05 0.5 1.5}; do last $Q/delta_$d.log; done | tee -a "$OUT/session.log" ;;
+    table3)
+      runs=()
+      for m in ${T3_MEMBERS:-1 10} l2; do
+        [ $m = l2 ] && [ "${T3_L2:-1}" = 0 ] && continue
+        [ $SECONDS -lt $((DEADLINE - 90)) ] || { log "table3: no time for $m"; break; }
+        if [ $m = l2 ]; then args="--heuristic l2"; else args="--members $m"; fi
+        python -m fwm plan $Q/run/model --tasks train zero_shot --episodes ${T3_EPISODES:-20} \
+          --worlds $((5 * ${T3_EPISODES:-20})) --grid ${T3_GRID:-100} $args --compile \
+          --failed-pick-radius 0.02 --memory-budget 17179869184 --device $DEV --out $Q/t3_$m \
+          $([ -d $Q/t3_$m ] && echo --resume) 2>&1 | tr '\r' '\n' \
+          | grep --line-buffered -v 'it/s\]$\|^Module ' | tail -3 | tee -a "$OUT/session.log"
+        [ -f $Q/t3_$m/summary.json ] || continue
+        cp $Q/t3_$m/summary.json "$OUT/t3_${m}_summary.json"; runs+=($Q/t3_$m)
+      done
+      python -m fwm plan-report $Q/run/plan "${runs[@]}" --out "$OUT/table3" 2>&1 \
+        | tail -3 | tee -a "$OUT/session.log" ;;
     wait)
       while { running pipeline || running experts || running ccd_experts; } \
           && [ $SECONDS -lt $DEADLINE ]; do

@@ -1,11 +1,16 @@
 """Per-step host cost of collection's "policy" stage against the number of worlds.
 
 Collection's ``policy`` stage (``sim.runner.EpisodeRunner``: the policy's ``act`` and the goal
-checks after every primitive) runs on the host for all worlds at once. This times its parts on
-real states, the frames of a transitions dataset (``--data``; object positions and in-hand
-flags, upright orientations) tiled to W worlds, median of ``--repeats`` after one warm-up:
+checks after every primitive) runs on the host, the policy for each policy group of at most
+``--group`` worlds (default the runner's ``POLICY_CHUNK``, as in collection; one thread here),
+the checks for all worlds at once. This times its parts on real states, the frames of a
+transitions dataset (``--data``; object positions and in-hand flags, upright orientations) tiled
+to W worlds, median of ``--repeats`` after one warm-up:
 
-- ``act``: the data policy of the dataset's environment (``sim.experts.make_policy``);
+- ``act``: the data policy of the dataset's environment (``sim.experts.make_policy``), its plans
+  made in the warm-up call (a step in which no episode starts);
+- ``replan``: the same after resetting every world, so that every world plans (the step after a
+  reset; in collection ~1/5 of the worlds a step);
 - ``goal``: ``sim.tasks.goal_reached`` for the first task of the split;
 - ``zero_shot``: ``sim.tasks.zero_shot_reached``, the check that drops training episodes
   which build a zero-shot structure by chance.
@@ -29,6 +34,7 @@ from plan_throughput import timed  # this folder's script, on sys.path when run
 
 from dataset.format import open_dataset
 from sim.experts import make_policy
+from sim.runner import POLICY_CHUNK, policy_groups
 from sim.tasks import default_kinds, goal_reached, tasks_for, zero_shot_reached
 
 
@@ -42,17 +48,27 @@ def states(data: str, worlds: int, seed: int) -> tuple[str, np.ndarray, np.ndarr
     return ds.env, pos[idx], held[idx]
 
 
-def measure(data: str, worlds: int, repeats: int, seed: int) -> dict:
-    """One row: the stage's parts at ``worlds`` worlds [ms per step]."""
+def measure(data: str, worlds: int, group: int, repeats: int, seed: int) -> dict:
+    """One row: the stage's parts at ``worlds`` worlds in groups of ``group`` [ms per step]."""
     env, pos, held = states(data, worlds, seed)
     kinds = default_kinds(env)
     quat = np.zeros((*pos.shape[:2], 4))
     quat[..., 0] = 1.0
     task = tasks_for(env, "train")[0]
-    policy = make_policy("data", task, kinds, worlds, np.random.default_rng(seed))
+    groups = [g.worlds for g in policy_groups(np.zeros(worlds, dtype=np.int64), 1, group)]
+    policies = [make_policy("data", task, kinds, len(g), np.random.default_rng([seed, i]))
+                for i, g in enumerate(groups)]
+
+    def act(replan: bool) -> None:
+        for policy, g in zip(policies, groups, strict=True):
+            if replan:
+                policy.reset()
+            policy.act(pos[g], quat[g], held[g])
+
     cpu = torch.device("cpu")
-    row = dict(env=env, worlds=worlds,
-               act_ms=timed(lambda: policy.act(pos, quat, held), cpu, repeats)[0],
+    row = dict(env=env, worlds=worlds, group=group, groups=len(groups),
+               act_ms=timed(lambda: act(False), cpu, repeats)[0],
+               replan_ms=timed(lambda: act(True), cpu, repeats)[0],
                goal_ms=timed(lambda: goal_reached(task, kinds, pos, quat, held), cpu, repeats)[0],
                zero_shot_ms=timed(lambda: zero_shot_reached(env, kinds, pos, quat, held), cpu,
                                   repeats)[0])
@@ -65,16 +81,19 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True, help="a transitions dataset (its frames' states)")
     p.add_argument("--worlds", type=int, nargs="+", default=[1024, 8192])
+    p.add_argument("--group", type=int, default=POLICY_CHUNK,
+                   help="worlds per policy group (default: the runner's, as in collection)")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="policy_throughput.json")
     args = p.parse_args()
-    rows = [measure(args.data, w, args.repeats, args.seed) for w in args.worlds]
-    print("| env | worlds | act ms | goal ms | zero-shot ms | total ms |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    rows = [measure(args.data, w, args.group, args.repeats, args.seed) for w in args.worlds]
+    print("| env | worlds | groups | act ms | replan ms | goal ms | zero-shot ms | total ms |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for r in rows:
-        print(f"| {r['env']} | {r['worlds']} | {r['act_ms']:.1f} | {r['goal_ms']:.1f} | "
-              f"{r['zero_shot_ms']:.1f} | {r['total_ms']:.1f} |")
+        print(f"| {r['env']} | {r['worlds']} | {r['groups']} | {r['act_ms']:.1f} | "
+              f"{r['replan_ms']:.1f} | "
+              f"{r['goal_ms']:.1f} | {r['zero_shot_ms']:.1f} | {r['total_ms']:.1f} |")
     meta = dict(host=platform.node(), python=platform.python_version(),
                 date=time.strftime("%Y-%m-%d"), args=vars(args))
     with open(args.out, "w") as f:

@@ -169,7 +169,11 @@ class OptimalExpert:
         self._part_half = half_sizes(task.kinds)
         self._obj_half = half_sizes(self.kinds)
         self._order = np.array(task.build_order, dtype=np.int64)
-        self._ground = np.array([p.level == 0 for p in task.parts])
+        self._offsets = np.array([p.offset for p in task.parts])  # (P, 3)
+        ground = np.flatnonzero([p.level == 0 for p in task.parts])
+        self._anchor_kind = self._part_kind[ground, None] == self._kind[None, :]
+        self._anchor_off = self._offsets[ground]
+        """(G, N) object n may anchor bottom-level part g; (G, 3) the part's offset."""
         flips = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]], dtype=np.float64)
         self._flips = flips
         gx = np.arange(WORKSPACE_LO[0], WORKSPACE_HI[0] + 1e-9, GRID_STEP)
@@ -308,7 +312,7 @@ class OptimalExpert:
 
     def _layout(self, sites, flips):
         """Target centres (C, P, 3) of the parts for sites (C, 2) under mirror ``flips``."""
-        off = np.array([p.offset for p in self.task.parts])  # (P, 3)
+        off = self._offsets
         targets = np.empty((len(sites), self.task.nparts, 3))
         targets[..., :2] = sites[:, None, :] + flips[:, None, :] * off[None, :, :2]
         targets[..., 2] = off[None, :, 2]
@@ -321,32 +325,37 @@ class OptimalExpert:
         return np.all(lo >= WORKSPACE_LO + SITE_MARGIN, axis=(1, 2)) & np.all(
             hi <= WORKSPACE_HI - SITE_MARGIN, axis=(1, 2))
 
-    def _anchor_sites(self, pos, he, up, held):
-        """Sites (A, 2), flips (A, 2) and targets (A, P, 3) that put a bottom-level part onto an
-        upright, uncovered object of its kind lying on the table, inside the workspace."""
-        off = np.array([p.offset for p in self.task.parts])
-        covered = _covered(pos, he, held)
-        on_table = np.abs(pos[:, 2] - he[:, 2]) <= TABLE_GAP
-        sites, flips = [], []
+    def _anchor_sites(self, pos, he, up, held, covered) -> list[tuple]:
+        """Per world of the batch (``pos``, ``he`` (B, N, 3), ``up``, ``held``, ``covered`` (B,
+        N)): sites (A, 2), flips (A, 2) and targets (A, P, 3) that put a bottom-level part onto an
+        upright, uncovered object of its kind lying on the table, inside the workspace; in the
+        order part, object, flip."""
+        on_table = np.abs(pos[..., 2] - he[..., 2]) <= TABLE_GAP
         anchor_ok = up & ~held & on_table & ~covered
-        for p in np.flatnonzero(self._ground):
-            for n in np.flatnonzero(anchor_ok & (self._kind == self._part_kind[p])):
-                for f in self._flips:
-                    sites.append(pos[n, :2] - f * off[p, :2])
-                    flips.append(f)
-        sites, flips = np.array(sites).reshape(-1, 2), np.array(flips).reshape(-1, 2)
+        b, p, n = np.nonzero(anchor_ok[:, None, :] & self._anchor_kind[None])
+        f = self._flips[None]
+        sites = (pos[b, n, None, :2] - f * self._anchor_off[p, None, :2]).reshape(-1, 2)
+        flips = np.broadcast_to(f, (len(b), *self._flips.shape)).reshape(-1, 2)
         targets = self._layout(sites, flips)
         keep = self._inside(targets)
-        return sites[keep], flips[keep], targets[keep]
+        world = np.repeat(b, len(self._flips))[keep]
+        cut = np.cumsum(np.bincount(world, minlength=len(pos)))[:-1]
+        return list(zip(*(np.split(x[keep], cut) for x in (sites, flips, targets)), strict=True))
 
     def _score_sites(self, worlds, pos, he, up, held) -> dict[int, tuple]:
         """Candidate sites of the given worlds and their scores, all worlds scored at once on
-        ``self.device``: world -> (sites, flips, targets, score), candidates in the order anchor
-        sites then grid sites. Score = parts in place - 100 x blocking objects - objects whose
-        pick would bring a finger pad down onto a planned block (a raised, overhanging one
-        such as a brick on two cubes would be knocked off)."""
+        ``self.device``: world -> (anchors, score, covered): the world's anchor sites (sites,
+        flips, targets; :meth:`_anchor_sites`), the scores of its candidates in the order anchor
+        sites then grid sites, and its objects' covered flags. Score = parts in place - 100 x
+        blocking objects - objects whose pick would bring a finger pad down onto a planned block
+        (a raised, overhanging one such as a brick on two cubes would be knocked off)."""
         out: dict[int, tuple] = {}
-        anchors = {w: self._anchor_sites(pos[w], he[w], up[w], held[w]) for w in worlds}
+        if not worlds:
+            return out
+        covered = _covered(pos[worlds], he[worlds], held[worlds])
+        anchors = dict(zip(worlds, self._anchor_sites(pos[worlds], he[worlds], up[worlds],
+                                                      held[worlds], covered), strict=True))
+        covered = dict(zip(worlds, covered, strict=True))
         p, n = self.task.nparts, self.nobj
         ncand = len(self._grid_sites) + max((len(a[0]) for a in anchors.values()), default=0)
         per_batch = max(1, PLAN_BATCH_ELEMENTS[self.device.type] // (ncand * p * n))
@@ -360,10 +369,10 @@ class OptimalExpert:
             na = max(len(anchors[w][0]) for w in ws)
             tgt = self._grid_targets_t.expand(len(ws), -1, -1, -1)
             if na:
-                a = torch.zeros((len(ws), na, p, 3), **t)
+                a = np.zeros((len(ws), na, p, 3))
                 for i, w in enumerate(ws):
-                    a[i, : len(anchors[w][2])] = torch.as_tensor(anchors[w][2], **t)
-                tgt = torch.cat([a, tgt], dim=1)
+                    a[i, : len(anchors[w][2])] = anchors[w][2]
+                tgt = torch.cat([torch.as_tensor(a, **t), tgt], dim=1)
             o = _planes(torch.as_tensor(pos[ws], **t)[:, None, None], -1)  # (3, B, 1, 1, N)
             oh = _planes(torch.as_tensor(he[ws], **t)[:, None, None], -1)
             hw = torch.as_tensor(held[ws], device=self.device)
@@ -377,21 +386,20 @@ class OptimalExpert:
             n_pad = (_pad_hits(tt, half, o) & ~excl).any(dim=2).sum(dim=2)
             score = (n_in_place - 100 * n_block - n_pad).cpu().numpy()
             for i, w in enumerate(ws):
-                sa, fa, ta = anchors[w]
-                keep = np.r_[np.arange(len(sa)), na + np.arange(len(self._grid_sites))]
-                out[w] = (np.concatenate([sa, self._grid_sites]),
-                          np.concatenate([fa, self._grid_flips]),
-                          np.concatenate([ta, self._grid_targets]), score[i, keep])
+                k = len(anchors[w][0])
+                out[w] = anchors[w], np.concatenate([score[i, :k], score[i, na:]]), covered[w]
         return out
 
     def _plan(self, w, pos, he, up, held, scored) -> _Plan:
         """A plan for world ``w`` from its scored sites (see :meth:`_score_sites`): the best
         site (ties broken by ``rng``) and an object slot for every part."""
         task = self.task
-        covered = _covered(pos, he, held)
-        sites, flips, targets, score = scored
+        (sites, flips, targets), score, covered = scored
         best = np.flatnonzero(score == score.max())
         c = int(self.rng.choice(best))
+        if c >= len(sites):  # a grid site
+            sites, flips, targets, c = (self._grid_sites, self._grid_flips, self._grid_targets,
+                                        c - len(sites))
         tgt = targets[c]
         match = self._match(tgt[None], pos, up, held, PLAN_MATCH_XY)[0]  # (P, N)
         slots = -np.ones(task.nparts, dtype=np.int64)

@@ -48,8 +48,8 @@
 #   delta         issue 13's δ grid search on the pipeline's ensemble: closed-loop stack4,
 #                 $DELTA_EPISODES (default 20) episodes per δ of $DELTAS (default 0.05 0.5 1.5),
 #                 failed-pick memory 0.02 m, one process per δ side by side (success rates
-#                 only: they share the GPU). The pipeline (preset v3) runs its own search
-#                 (0.02 0.05 0.1 0.175) before its plan step; this stage tries other δ beside it
+#                 only: they share the GPU). The pipeline (preset v4) runs its own search
+#                 (0.01 0.02 0.05 0.1) before its plan step; this stage tries other δ beside it
 #   table3        issue 13's Table 3 beside the pipeline's plan step (all members, FWM-H): FWM-H
 #                 with the first $T3_MEMBERS (default "1 10") members, then FWM-L² with all
 #                 (T3_L2=0: not); $T3_EPISODES (default 20) episodes per Cubes task, train and
@@ -70,7 +70,7 @@ DEADLINE=${DEADLINE:-560}; DEV=${DEV:-cuda}
 OVERRIDES=${OVERRIDES:-collect.worlds=10240 collect.transitions=204800 train.ensemble=5
   train.epochs=20 train.lr=5e-4 evaluate.episodes=64 evaluate.examples=200 evaluate.worlds=512
   plan.episodes=20 plan.worlds=100 plan.failed_pick_radius=0.02
-  plan.memory_budget=17179869184}  # the preset (v3) trains in TF32, compiled
+  plan.memory_budget=17179869184}  # the preset (v4) trains in bf16-autocast, compiled
 OVERRIDES="$OVERRIDES ${MORE_OVERRIDES:-}"  # MORE_OVERRIDES: added to the default (or given) ones
 OVERRIDES=${OVERRIDES//$'\n'/ }  # one line: bg pastes it into a bash -c script
 log() { echo "[$(date +%T)] $*" | tee -a "$OUT/session.log"; }

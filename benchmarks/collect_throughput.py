@@ -110,7 +110,7 @@ def table(rows: list[dict]) -> str:
     for r in rows:
         share = [f"{100 * r['stage_share'].get(s, 0.0):.0f}" for s in stages]
         mem = f"{r['gpu_memory']['total_mib']:.0f}" if r["gpu_memory"] else "-"
-        threads = r["config"]["policy_threads"] or "default"
+        threads = r["config"]["policy_threads"]
         step = r["config"]["timestep"]
         cells = [r["worlds"], r["workers"], threads, f"{1e3 * step:g}" if step else "default",
                  r["transitions"], f"{r['wall_s']:.1f}", f"{r['end_to_end_s']:.1f}",
@@ -132,7 +132,8 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=1, help="collection workers (> 1: Ray)")
     p.add_argument("--transitions", type=int, default=200)
     p.add_argument("--shard-transitions", type=int, help="default: automatic (see fwm collect)")
-    p.add_argument("--policy-threads", type=int, nargs="+", default=[None],
+    p.add_argument("--policy-threads", type=int, nargs="+",
+                   default=[CollectConfig.policy_threads],
                    help="CollectConfig.policy_threads (default: its default); several values: "
                    "one row each, in this order, in one process (later rows start warm)")
     p.add_argument("--timestep", type=float, nargs="+", default=[None],

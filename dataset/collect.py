@@ -49,7 +49,7 @@ from sim.scene import SceneConfig
 from sim.tasks import default_kinds
 
 JOB_TORCH_THREADS = 1
-"""Torch threads while a shard job runs (its physics and policy threads are ``--threads``): its
+"""Torch threads while a shard job runs (its physics threads are ``--threads``): its
 tensor work is many small ops (boxes, crops, IK). Measured inline on the 2-core machine, two
 threads made the crops 3-6x slower while other jobs ran and saved nothing when idle (0.38 s
 against 0.40 s per 200-transition shard). Shard bytes do not depend on it (tested)."""
@@ -104,19 +104,18 @@ def _collect_shard(job: ShardJob, spec: WorkerSpec) -> dict:
     cfg = CollectConfig(**{f.name: job.config[f.name] for f in fields(CollectConfig)})
     threads = cfg.threads or max(1, int(spec.num_cpus))
     env, observer = simulator(cfg, job.device or spec.device, threads)
-    policy_threads = cfg.policy_threads or threads
     env_seed, policy_seed, noise_seed = shard_seeds(cfg.seed, job.index, 3)
     env.rng = np.random.default_rng(env_seed)
     timer = StageTimer(env.device)
     start = time.perf_counter()
     if cfg.kind == "ranking":
         runner = shard_runner(cfg, job, env, observer, timer, "optimal", policy_seed,
-                              policy_threads)
+                              cfg.policy_threads)
         arrays, stats = ranking_shard(cfg, job, runner, noise_seed)
         count = len(arrays["eps"])
     else:
         runner = shard_runner(cfg, job, env, observer, timer, cfg.policy, policy_seed,
-                              policy_threads)
+                              cfg.policy_threads)
         arrays, stats = transition_shard(cfg, job, runner)
         count = int(len(arrays["done"]) - arrays["done"].sum()) if cfg.unit == "transitions" \
             else int(arrays["done"].sum())

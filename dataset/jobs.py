@@ -67,12 +67,11 @@ class CollectConfig:
     address: str | None = option(None, help="Ray cluster to join (default: RAY_ADDRESS, else "
                                  "an embedded Ray when --workers > 1)")
     gpu_per_worker: float | None = option(None, help="GPU fraction per Ray worker")
-    threads: int | None = option(None, help="physics threads (mujoco backend) and, unless "
-                                 "--policy-threads, policy threads per worker (default: its "
-                                 "CPUs)")
-    policy_threads: int | None = option(None, help="threads of the policy groups' actions and "
-                                        "goal checks (default: --threads); numpy policies "
-                                        "hold the GIL, so more threads can be slower")
+    threads: int | None = option(None, help="physics threads per worker (mujoco backend; "
+                                 "default: its CPUs)")
+    policy_threads: int = option(1, help="threads of the policy groups' actions and goal "
+                                 "checks; numpy policies hold the GIL, so more threads are "
+                                 "slower (measured: see the README)")
     colors: str = option("single", help="block colours", choices=("single", "distinct"))
     preview_frames: int = option(4, help="full side-camera images kept for the first frames "
                                  "of each transitions shard")
@@ -137,9 +136,9 @@ def validate(cfg: CollectConfig) -> CollectConfig:
     check_min("shard size", cfg.shard_size, 1)
     require(bool(cfg.eps) and all(e > 0 for e in cfg.eps),
             f"eps must be positive perturbation bounds, got {list(cfg.eps)}")
-    for name in ("threads", "policy_threads"):
-        if getattr(cfg, name) is not None:
-            check_min(name.replace("_", " "), getattr(cfg, name), 1)
+    if cfg.threads is not None:
+        check_min("threads", cfg.threads, 1)
+    check_min("policy threads", cfg.policy_threads, 1)
     check_min("max_resample", cfg.max_resample, 0)
     require(cfg.timestep is None or cfg.timestep > 0,
             f"timestep must be > 0 s, got {cfg.timestep}")

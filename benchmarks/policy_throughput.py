@@ -2,7 +2,7 @@
 
 Collection's ``policy`` stage (``sim.runner.EpisodeRunner``: the policy's ``act`` and the goal
 checks after every primitive) runs on the host, the policy for each policy group of at most
-``--group`` worlds (default the runner's ``POLICY_CHUNK``, as in collection; one thread here),
+``--group`` worlds (default the runner's ``POLICY_CHUNK``, as in collection) on ``--threads``,
 the checks for all worlds at once. This times its parts on real states, the frames of a
 transitions dataset (``--data``; object positions and in-hand flags, upright orientations) tiled
 to W worlds, median of ``--repeats`` after one warm-up:
@@ -33,8 +33,9 @@ import torch
 from plan_throughput import timed  # this folder's script, on sys.path when run
 
 from dataset.format import open_dataset
+from dataset.jobs import CollectConfig
 from sim.experts import make_policy
-from sim.runner import POLICY_CHUNK, policy_groups
+from sim.runner import POLICY_CHUNK, policy_groups, thread_pool
 from sim.tasks import default_kinds, goal_reached, tasks_for, zero_shot_reached
 
 
@@ -48,8 +49,9 @@ def states(data: str, worlds: int, seed: int) -> tuple[str, np.ndarray, np.ndarr
     return ds.env, pos[idx], held[idx]
 
 
-def measure(data: str, worlds: int, group: int, repeats: int, seed: int) -> dict:
-    """One row: the stage's parts at ``worlds`` worlds in groups of ``group`` [ms per step]."""
+def measure(data: str, worlds: int, group: int, threads: int, repeats: int, seed: int) -> dict:
+    """One row: the stage's parts at ``worlds`` worlds in groups of ``group``, the groups'
+    policies on ``threads`` threads (the runner's pool) [ms per step]."""
     env, pos, held = states(data, worlds, seed)
     kinds = default_kinds(env)
     quat = np.zeros((*pos.shape[:2], 4))
@@ -59,14 +61,20 @@ def measure(data: str, worlds: int, group: int, repeats: int, seed: int) -> dict
     policies = [make_policy("data", task, kinds, len(g), np.random.default_rng([seed, i]))
                 for i, g in enumerate(groups)]
 
+    def act_group(i: int, replan: bool) -> None:
+        if replan:
+            policies[i].reset()
+        policies[i].act(pos[groups[i]], quat[groups[i]], held[groups[i]])
+
     def act(replan: bool) -> None:
-        for policy, g in zip(policies, groups, strict=True):
-            if replan:
-                policy.reset()
-            policy.act(pos[g], quat[g], held[g])
+        if threads > 1:
+            list(thread_pool(threads).map(lambda i: act_group(i, replan), range(len(groups))))
+        else:
+            for i in range(len(groups)):
+                act_group(i, replan)
 
     cpu = torch.device("cpu")
-    row = dict(env=env, worlds=worlds, group=group, groups=len(groups),
+    row = dict(env=env, worlds=worlds, group=group, groups=len(groups), threads=threads,
                act_ms=timed(lambda: act(False), cpu, repeats)[0],
                replan_ms=timed(lambda: act(True), cpu, repeats)[0],
                goal_ms=timed(lambda: goal_reached(task, kinds, pos, quat, held), cpu, repeats)[0],
@@ -83,17 +91,21 @@ def main() -> None:
     p.add_argument("--worlds", type=int, nargs="+", default=[1024, 8192])
     p.add_argument("--group", type=int, default=POLICY_CHUNK,
                    help="worlds per policy group (default: the runner's, as in collection)")
+    p.add_argument("--threads", type=int, nargs="+", default=[CollectConfig.policy_threads],
+                   help="policy threads (default: collection's); several: one row each")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="policy_throughput.json")
     args = p.parse_args()
-    rows = [measure(args.data, w, args.group, args.repeats, args.seed) for w in args.worlds]
-    print("| env | worlds | groups | act ms | replan ms | goal ms | zero-shot ms | total ms |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    rows = [measure(args.data, w, args.group, t, args.repeats, args.seed)
+            for w in args.worlds for t in args.threads]
+    print("| env | worlds | groups | threads | act ms | replan ms | goal ms | zero-shot ms | "
+          "total ms |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for r in rows:
-        print(f"| {r['env']} | {r['worlds']} | {r['groups']} | {r['act_ms']:.1f} | "
-              f"{r['replan_ms']:.1f} | "
-              f"{r['goal_ms']:.1f} | {r['zero_shot_ms']:.1f} | {r['total_ms']:.1f} |")
+        cells = (r["env"], r["worlds"], r["groups"], r["threads"], *(
+            f"{r[k]:.1f}" for k in ("act_ms", "replan_ms", "goal_ms", "zero_shot_ms", "total_ms")))
+        print("| " + " | ".join(str(c) for c in cells) + " |")
     meta = dict(host=platform.node(), python=platform.python_version(),
                 date=time.strftime("%Y-%m-%d"), args=vars(args))
     with open(args.out, "w") as f:

@@ -152,9 +152,9 @@ class OptimalExpert:
 
     The candidate sites of all worlds that (re)plan in a step are scored together with torch on
     ``device`` (the env's device: thousands of worlds' sites at once on a GPU). Tracking the
-    plans and choosing the actions run for all worlds at once in numpy; what draws from ``rng``
-    (a site among the best, a free spot) and a new plan's first action run per world, in world
-    order, so the draws follow the world-by-world order of the loop this replaced.
+    plans, choosing the new plans' objects and choosing the actions run for all worlds at once
+    in numpy; what draws from ``rng`` (a site among the best, a free spot) runs per world, in
+    world order, so the draws follow the world-by-world order of the loop this replaced.
     """
 
     def __init__(self, task: Task, kinds, nworld: int, rng: np.random.Generator,
@@ -266,11 +266,11 @@ class OptimalExpert:
         for j in range(start, len(order)):
             w = order[j]
             if replan[w]:
-                plan = self.plans[w] = self._plan(w, pos[w], he[w], up[w], held[w], scored[w])
-                targets[w], slots[w] = plan.targets, plan.slots
+                site, flip, targets[w] = self._choose(scored[w])
                 if not (alone or held[w].any()):
-                    drawn[w] = j, copy.deepcopy(self.rng.bit_generator.state)
+                    drawn[w] = j, copy.deepcopy(self.rng.bit_generator.state), site, flip
                     continue
+                self._assign(np.array([w]), scored, state, targets, slots, [(site, flip)])
                 self._first_action(np.array([w]), *arrays)
             if free[w]:
                 xy[w] = self._free_spot(free_half[w], pos[w], he[w], held[w], targets[w],
@@ -278,11 +278,12 @@ class OptimalExpert:
         if not drawn:
             return len(order)
         new = np.array(list(drawn))
+        self._assign(new, scored, state, targets, slots, [d[2:] for d in drawn.values()])
         self._first_action(new, *arrays)
         if not free[new].any():
             return len(order)
         w = new[free[new]][0]
-        j, self.rng.bit_generator.state = drawn[w]
+        j, self.rng.bit_generator.state = drawn[w][:2]
         xy[w] = self._free_spot(free_half[w], pos[w], he[w], held[w], targets[w], exclude[w])
         return j + 1
 
@@ -305,10 +306,11 @@ class OptimalExpert:
         self._dy[fresh] = 0.0
         self._dy[~now] = 0.0
 
-    def _match(self, targets, pos, up, held, tol=IN_PLACE_XY):
-        """(C, P, N) bool: object n sits in place as part p."""
-        ok = _near(_planes(targets[..., None, :], -1), _planes(pos[None, None], -1), tol)
-        return ok & self._kind_match[None] & (up & ~held)[None, None, :]
+    def _match(self, targets, pos, up, held, tol):
+        """(B, P, N) bool: object n sits in place as part p (``targets`` (B, P, 3), ``pos``
+        (B, N, 3), ``up``, ``held`` (B, N))."""
+        ok = _near(_planes(targets[:, :, None, :], -1), _planes(pos[:, None], -1), tol)
+        return ok & self._kind_match[None] & (up & ~held)[:, None, :]
 
     def _layout(self, sites, flips):
         """Target centres (C, P, 3) of the parts for sites (C, 2) under mirror ``flips``."""
@@ -390,39 +392,42 @@ class OptimalExpert:
                 out[w] = anchors[w], np.concatenate([score[i, :k], score[i, na:]]), covered[w]
         return out
 
-    def _plan(self, w, pos, he, up, held, scored) -> _Plan:
-        """A plan for world ``w`` from its scored sites (see :meth:`_score_sites`): the best
-        site (ties broken by ``rng``) and an object slot for every part."""
-        task = self.task
-        (sites, flips, targets), score, covered = scored
+    def _choose(self, scored) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A world's plan site from its scored candidates (see :meth:`_score_sites`): the best,
+        ties broken by ``rng``; (site, flip, part targets (P, 3))."""
+        (sites, flips, targets), score, _ = scored
         best = np.flatnonzero(score == score.max())
         c = int(self.rng.choice(best))
         if c >= len(sites):  # a grid site
             sites, flips, targets, c = (self._grid_sites, self._grid_flips, self._grid_targets,
                                         c - len(sites))
-        tgt = targets[c]
-        match = self._match(tgt[None], pos, up, held, PLAN_MATCH_XY)[0]  # (P, N)
-        slots = -np.ones(task.nparts, dtype=np.int64)
-        used = np.zeros(self.nobj, dtype=bool)
-        for p in range(task.nparts):
-            hit = np.flatnonzero(match[p])
-            if hit.size:
-                slots[p] = hit[0]
-                used[hit[0]] = True
+        return sites[c], flips[c], targets[c]
+
+    def _assign(self, worlds, scored, state, targets, slots, sites) -> None:
+        """Give the new plans of ``worlds`` (their ``targets`` chosen, ``sites`` their (site,
+        flip)) an object slot for every part, into ``slots`` and ``self.plans``: a part already
+        in place keeps its object; the others, in build order, take the free object of their
+        kind of least cost: the distance to the target [m], + 1 if covered, + 1 if not upright,
+        − 10 if held."""
+        pos, _, up, held = (x[worlds] for x in state)
+        tgt = targets[worlds]
+        covered = np.stack([scored[w][2] for w in worlds])
+        b = np.arange(len(worlds))
+        match = self._match(tgt, pos, up, held, PLAN_MATCH_XY)  # (B, P, N)
+        has, first = match.any(axis=2), match.argmax(axis=2)
+        out = np.where(has, first, -1)
+        used = np.zeros(held.shape, dtype=bool)
+        used[np.nonzero(has)[0], first[has]] = True
         for p in self._order:
-            if slots[p] >= 0:
-                continue
-            cand = np.flatnonzero(~used & (self._kind == self._part_kind[p]))
-            cost = (
-                np.linalg.norm(pos[cand, :2] - tgt[p, :2], axis=-1)
-                + 1.0 * covered[cand]
-                + 1.0 * ~up[cand]
-                - 10.0 * held[cand]
-            )
-            n = int(cand[np.argmin(cost)])
-            slots[p] = n
-            used[n] = True
-        return _Plan(sites[c], flips[c], tgt, slots)
+            todo = out[:, p] < 0
+            cost = (np.linalg.norm(pos[..., :2] - tgt[:, p, None, :2], axis=-1) + 1.0 * covered
+                    + 1.0 * ~up - 10.0 * held)
+            n = np.where(~used & (self._kind == self._part_kind[p]), cost, np.inf).argmin(axis=1)
+            out[todo, p] = n[todo]
+            used[b[todo], n[todo]] = True
+        slots[worlds] = out
+        for i, w in enumerate(worlds):
+            self.plans[w] = _Plan(*sites[i], tgt[i], out[i])
 
     def _track(self, targets, slots, pos, he, up, held):
         """Adjusted targets (W, P, 3) and in-place flags (W, P) of the plans ``targets``

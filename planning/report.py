@@ -85,18 +85,20 @@ def _cell(pooled: dict | None) -> str:
 
 
 def table3(summaries: list[dict]) -> tuple[str, list[dict]]:
-    """Markdown and rows of the Table 3 layout (runs merged per model, agent and size)."""
-    rows: dict[tuple[str, str, int], dict] = {}
+    """Markdown and rows of the Table 3 layout: runs of one model, agent and size share a row
+    (e.g. a Cubes and a Shapes run), unless their cells overlap (e.g. two Cubes runs at
+    different δ): then each has its own row, in the order given."""
+    rows: list[tuple[tuple[str, str, int], dict]] = []
     for s in summaries:
-        key = (_label(s), *agent(s))
-        row = rows.setdefault(key, {})
-        for split, pooled in s["splits"].items():
-            row[(s["env"], split)] = pooled
+        key, cells = (_label(s), *agent(s)), {(s["env"], sp): p for sp, p in s["splits"].items()}
+        row = next((r for k, r in rows if k == key and not cells.keys() & r.keys()), None)
+        if row is None:
+            rows.append((key, row := {}))
+        row.update(cells)
     lines = ["| Model | Agent | # Models | Cubes train | Cubes zero-shot | Shapes train | "
              "Shapes zero-shot |", "|---|---|---:|---:|---:|---:|---:|"]
     out = []
-    for (label, name, n), row in sorted(rows.items(), key=lambda kv: (kv[0][0], kv[0][1],
-                                                                       -kv[0][2])):
+    for (label, name, n), row in sorted(rows, key=lambda kv: (kv[0][0], kv[0][1], -kv[0][2])):
         lines.append(f"| {label} | {name} | {n} | "
                      + " | ".join(_cell(row.get(c)) for c in COLUMNS) + " |")
         out.append(dict(model=label, agent=name, models=n,

@@ -66,12 +66,10 @@ def measure(data: str, worlds: int, group: int, threads: int, repeats: int, seed
             policies[i].reset()
         policies[i].act(pos[groups[i]], quat[groups[i]], held[groups[i]])
 
+    run = thread_pool(threads).map if threads > 1 else map  # as the runner: inline for one
+
     def act(replan: bool) -> None:
-        if threads > 1:
-            list(thread_pool(threads).map(lambda i: act_group(i, replan), range(len(groups))))
-        else:
-            for i in range(len(groups)):
-                act_group(i, replan)
+        list(run(lambda i: act_group(i, replan), range(len(groups))))
 
     cpu = torch.device("cpu")
     row = dict(env=env, worlds=worlds, group=group, groups=len(groups), threads=threads,

@@ -145,10 +145,9 @@ def expert_goals(env: BatchedEnv, task: Task, block_qpos: np.ndarray, active: np
     order = np.zeros((env.nworld, task.nparts), np.int64)
     build = np.asarray(task.build_order)
     for g, policy in zip(runner.groups, runner.policies, strict=True):
-        for i, w in enumerate(g.worlds):
-            plan = policy.policy.plans[i]
-            if ok[w] and plan is not None:
-                order[w] = plan.slots[build]
+        expert = policy.policy
+        done = ok[g.worlds] & expert.planned
+        order[g.worlds[done]] = expert.slots[done][:, build]
     return GoalExamples(observe(env, observer, oracle), order, ok, actions)
 
 

@@ -20,7 +20,6 @@ offset from the pick point.
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -118,14 +117,6 @@ def _planes(x, axis: int):
     return np.ascontiguousarray(np.moveaxis(x, axis, 0))
 
 
-@dataclass
-class _Plan:
-    site: np.ndarray
-    flip: np.ndarray
-    targets: np.ndarray  # (P, 3)
-    slots: np.ndarray  # (P,) object slot of each part
-
-
 class OptimalExpert:
     """Builds the task's structure from any state, closed loop.
 
@@ -183,8 +174,7 @@ class OptimalExpert:
         sites = np.repeat(self._grid, len(flips), axis=0)
         gflips = np.tile(flips, (len(self._grid), 1))
         keep = self._inside(self._layout(sites, gflips))
-        self._grid_sites, self._grid_flips = sites[keep], gflips[keep]
-        self._grid_targets = self._layout(self._grid_sites, self._grid_flips)
+        self._grid_targets = self._layout(sites[keep], gflips[keep])
         self.device = torch.device(device)
         """Where site candidates are scored (many worlds and sites at once)."""
         t = {"dtype": torch.float64, "device": self.device}
@@ -192,11 +182,12 @@ class OptimalExpert:
         self._kind_match = self._part_kind[:, None] == self._kind[None, :]
         self._kind_match_t = torch.as_tensor(self._kind_match, device=self.device)
         self._grid_targets_t = torch.as_tensor(self._grid_targets, **t)
-        self.plans: list[_Plan | None] = [None] * self.nworld
+        self.planned = np.zeros(self.nworld, dtype=bool)
+        """(W,) the worlds that have a plan (cleared by :meth:`reset`)."""
+        self.slots = np.zeros((self.nworld, task.nparts), dtype=np.int64)
+        """(W, P) the object slot of each part of a world's plan (stale where not ``planned``)."""
         self._targets = np.zeros((self.nworld, task.nparts, 3))
-        self._slots = np.zeros((self.nworld, task.nparts), dtype=np.int64)
-        """Every world's plan as arrays (W, P, 3) and (W, P), what ``plans`` holds (stale where
-        a world has no plan)."""
+        """(W, P, 3) the part targets of a world's plan, as laid out at its site."""
         self._placed = np.zeros((self.nworld, task.nparts), dtype=bool)
         """(W, P) the parts in place at the last step (a plan whose part leaves its place is
         re-planned)."""
@@ -209,8 +200,7 @@ class OptimalExpert:
     # ---------------------------------------------------------------------------------------
     def reset(self, mask: np.ndarray | None = None) -> None:
         m = _mask(mask, self.nworld)
-        for w in np.flatnonzero(m):
-            self.plans[w] = None
+        self.planned[m] = False
         self._has_prev[m] = False
         self._dy[m] = 0.0
 
@@ -226,11 +216,10 @@ class OptimalExpert:
         self._update_dy(pos, held)
         # Every world's plan is tracked and acted on at once; worlds without a plan, or whose
         # placed part moved, plan now (their sites scored together, the expensive part).
-        targets, slots = self._targets, self._slots  # a new plan is written into both
-        planned = np.array([p is not None for p in self.plans])
+        targets, slots = self._targets, self.slots  # a new plan is written into both
         state = pos, he, up, held
         tracked, in_place = self._track(targets, slots, *state)
-        replan = ~planned | np.any(self._placed & ~in_place, axis=1)
+        replan = ~self.planned | np.any(self._placed & ~in_place, axis=1)
         decision = self._decide(tracked, slots, in_place, pos, he, held)
         xy, free, free_half, exclude = decision
         scored = self._score_sites(np.flatnonzero(replan).tolist(), *state)
@@ -266,11 +255,11 @@ class OptimalExpert:
         for j in range(start, len(order)):
             w = order[j]
             if replan[w]:
-                site, flip, targets[w] = self._choose(scored[w])
+                targets[w] = self._choose(scored[w])
                 if not (alone or held[w].any()):
-                    drawn[w] = j, copy.deepcopy(self.rng.bit_generator.state), site, flip
+                    drawn[w] = j, copy.deepcopy(self.rng.bit_generator.state)
                     continue
-                self._assign(np.array([w]), scored, state, targets, slots, [(site, flip)])
+                self._assign(np.array([w]), scored, state, targets, slots)
                 self._first_action(np.array([w]), *arrays)
             if free[w]:
                 xy[w] = self._free_spot(free_half[w], pos[w], he[w], held[w], targets[w],
@@ -278,12 +267,12 @@ class OptimalExpert:
         if not drawn:
             return len(order)
         new = np.array(list(drawn))
-        self._assign(new, scored, state, targets, slots, [d[2:] for d in drawn.values()])
+        self._assign(new, scored, state, targets, slots)
         self._first_action(new, *arrays)
         if not free[new].any():
             return len(order)
         w = new[free[new]][0]
-        j, self.rng.bit_generator.state = drawn[w][:2]
+        j, self.rng.bit_generator.state = drawn[w]
         xy[w] = self._free_spot(free_half[w], pos[w], he[w], held[w], targets[w], exclude[w])
         return j + 1
 
@@ -327,10 +316,10 @@ class OptimalExpert:
         return np.all(lo >= WORKSPACE_LO + SITE_MARGIN, axis=(1, 2)) & np.all(
             hi <= WORKSPACE_HI - SITE_MARGIN, axis=(1, 2))
 
-    def _anchor_sites(self, pos, he, up, held, covered) -> list[tuple]:
+    def _anchor_sites(self, pos, he, up, held, covered) -> list[np.ndarray]:
         """Per world of the batch (``pos``, ``he`` (B, N, 3), ``up``, ``held``, ``covered`` (B,
-        N)): sites (A, 2), flips (A, 2) and targets (A, P, 3) that put a bottom-level part onto an
-        upright, uncovered object of its kind lying on the table, inside the workspace; in the
+        N)): the part targets (A, P, 3) of the sites that put a bottom-level part onto an
+        upright, uncovered object of its kind lying on the table, inside the workspace, in the
         order part, object, flip."""
         on_table = np.abs(pos[..., 2] - he[..., 2]) <= TABLE_GAP
         anchor_ok = up & ~held & on_table & ~covered
@@ -341,13 +330,12 @@ class OptimalExpert:
         targets = self._layout(sites, flips)
         keep = self._inside(targets)
         world = np.repeat(b, len(self._flips))[keep]
-        cut = np.cumsum(np.bincount(world, minlength=len(pos)))[:-1]
-        return list(zip(*(np.split(x[keep], cut) for x in (sites, flips, targets)), strict=True))
+        return np.split(targets[keep], np.cumsum(np.bincount(world, minlength=len(pos)))[:-1])
 
     def _score_sites(self, worlds, pos, he, up, held) -> dict[int, tuple]:
         """Candidate sites of the given worlds and their scores, all worlds scored at once on
-        ``self.device``: world -> (anchors, score, covered): the world's anchor sites (sites,
-        flips, targets; :meth:`_anchor_sites`), the scores of its candidates in the order anchor
+        ``self.device``: world -> (anchors, score, covered): the part targets of the world's
+        anchor sites (:meth:`_anchor_sites`), the scores of its candidates in the order anchor
         sites then grid sites, and its objects' covered flags. Score = parts in place - 100 x
         blocking objects - objects whose pick would bring a finger pad down onto a planned block
         (a raised, overhanging one such as a brick on two cubes would be knocked off)."""
@@ -359,7 +347,7 @@ class OptimalExpert:
                                                       held[worlds], covered), strict=True))
         covered = dict(zip(worlds, covered, strict=True))
         p, n = self.task.nparts, self.nobj
-        ncand = len(self._grid_sites) + max((len(a[0]) for a in anchors.values()), default=0)
+        ncand = len(self._grid_targets) + max((len(a) for a in anchors.values()), default=0)
         per_batch = max(1, PLAN_BATCH_ELEMENTS[self.device.type] // (ncand * p * n))
         t = {"dtype": torch.float64, "device": self.device}
         block_half = self._part_half_t.clone()
@@ -368,12 +356,12 @@ class OptimalExpert:
             _planes(self._part_half_t[:, None, :], -1)  # (3, P, 1)
         for lo in range(0, len(worlds), per_batch):
             ws = worlds[lo: lo + per_batch]
-            na = max(len(anchors[w][0]) for w in ws)
+            na = max(len(anchors[w]) for w in ws)
             tgt = self._grid_targets_t.expand(len(ws), -1, -1, -1)
             if na:
                 a = np.zeros((len(ws), na, p, 3))
                 for i, w in enumerate(ws):
-                    a[i, : len(anchors[w][2])] = anchors[w][2]
+                    a[i, : len(anchors[w])] = anchors[w]
                 tgt = torch.cat([torch.as_tensor(a, **t), tgt], dim=1)
             o = _planes(torch.as_tensor(pos[ws], **t)[:, None, None], -1)  # (3, B, 1, 1, N)
             oh = _planes(torch.as_tensor(he[ws], **t)[:, None, None], -1)
@@ -388,24 +376,21 @@ class OptimalExpert:
             n_pad = (_pad_hits(tt, half, o) & ~excl).any(dim=2).sum(dim=2)
             score = (n_in_place - 100 * n_block - n_pad).cpu().numpy()
             for i, w in enumerate(ws):
-                k = len(anchors[w][0])
+                k = len(anchors[w])
                 out[w] = anchors[w], np.concatenate([score[i, :k], score[i, na:]]), covered[w]
         return out
 
-    def _choose(self, scored) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """A world's plan site from its scored candidates (see :meth:`_score_sites`): the best,
-        ties broken by ``rng``; (site, flip, part targets (P, 3))."""
-        (sites, flips, targets), score, _ = scored
+    def _choose(self, scored) -> np.ndarray:
+        """The part targets (P, 3) of a world's new plan: its best scored candidate site (see
+        :meth:`_score_sites`), ties broken by ``rng``."""
+        targets, score, _ = scored
         best = np.flatnonzero(score == score.max())
         c = int(self.rng.choice(best))
-        if c >= len(sites):  # a grid site
-            sites, flips, targets, c = (self._grid_sites, self._grid_flips, self._grid_targets,
-                                        c - len(sites))
-        return sites[c], flips[c], targets[c]
+        return targets[c] if c < len(targets) else self._grid_targets[c - len(targets)]
 
-    def _assign(self, worlds, scored, state, targets, slots, sites) -> None:
-        """Give the new plans of ``worlds`` (their ``targets`` chosen, ``sites`` their (site,
-        flip)) an object slot for every part, into ``slots`` and ``self.plans``: a part already
+    def _assign(self, worlds, scored, state, targets, slots) -> None:
+        """Give the new plans of ``worlds`` (their ``targets`` chosen) an object slot for every
+        part, into ``slots``, and mark them ``planned``: a part already
         in place keeps its object; the others, in build order, take the free object of their
         kind of least cost: the distance to the target [m], + 1 if covered, + 1 if not upright,
         − 10 if held."""
@@ -426,8 +411,7 @@ class OptimalExpert:
             out[todo, p] = n[todo]
             used[b[todo], n[todo]] = True
         slots[worlds] = out
-        for i, w in enumerate(worlds):
-            self.plans[w] = _Plan(*sites[i], tgt[i], out[i])
+        self.planned[worlds] = True
 
     def _track(self, targets, slots, pos, he, up, held):
         """Adjusted targets (W, P, 3) and in-place flags (W, P) of the plans ``targets``

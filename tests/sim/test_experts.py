@@ -281,9 +281,9 @@ def test_reset_clears_plans():
     sim = KinematicSim(kinds, random_placement(kinds, 3, np.random.default_rng(2)))
     expert = OptimalExpert(task, kinds, 3, np.random.default_rng(2))
     expert.act(*sim.state())
-    assert all(p is not None for p in expert.plans)
+    assert expert.planned.all()
     expert.reset(np.array([True, False, True]))
-    assert expert.plans[0] is None and expert.plans[1] is not None and expert.plans[2] is None
+    assert expert.planned.tolist() == [False, True, False]
 
 
 def test_worlds_acting_together_draw_as_each_world_alone_in_turn():

@@ -56,8 +56,15 @@
 #                 zero-shot, on a $T3_GRID (default 100) grid, δ from the run's planning.json; a
 #                 run starts only while $DEADLINE leaves 90 s; then `fwm plan-report` over the
 #                 pipeline's plan and these into $OUT/table3
-#   wait          wait for the pipeline (and the -bg experts, if started) until they end or the call
-#                 has run $DEADLINE s
+#   sweep-bg      issue 11's recipe sweep beside the pipeline, in the background
+#                 (recipe_sweep.py): once the pipeline has collected, one `fwm train` per
+#                 recipe of $RECIPES (default: all of recipe_sweep.py's, in order) on its data,
+#                 $SWEEP_PARALLEL (default 2) at a time, flags $SWEEP_COMMON (default 5
+#                 members, 20 epochs, bf16-autocast, compiled), each evaluated on the
+#                 pipeline's sets once they exist; the table ($OUT/sweep/sweep.md) has the
+#                 pipeline's model as the baseline
+#   wait          wait for the pipeline (and the -bg experts and sweep, if started) until
+#                 they end or the call has run $DEADLINE s
 # Progress is timestamped in session.log; the pipeline's log and small outputs are copied beside
 # it after every stage and come back as $OUT/results.tgz (benchmarks/gpu_out.sh). The pipeline
 # lives in /tmp/fwm-q (kept between calls of one machine).
@@ -87,7 +94,12 @@ running() { [ -f "$Q/$1.log" ] && [ ! -f "$Q/$1.done" ]; }
 copy_outputs() {  # small files only: logs, configs, summaries, metrics, the report
   cp $Q/pipeline.log "$OUT/pipeline.log" 2>/dev/null
   for n in experts ccd_experts; do grep -av '^Module ' $Q/$n.log >"$OUT/$n.log" 2>/dev/null; done
-  cp $Q/expert_all_tasks.json $Q/ccd_experts.json "$OUT/" 2>/dev/null; [ -d $Q/run ] || return 0
+  cp $Q/expert_all_tasks.json $Q/ccd_experts.json "$OUT/" 2>/dev/null
+  cp $Q/sweep.log "$OUT/" 2>/dev/null
+  [ -d $Q/sweep ] && (cd $Q && find sweep -name '*.json' -size -2M -o -name '*.md' \
+     -o -name '*.log' -size -1M -o -name 'events.out.tfevents*' -size -4M | grep -v '/checkpoints/' | tar -cf - -T - \
+     2>/dev/null) | tar -xf - -C "$OUT"
+  [ -d $Q/run ] || return 0
   (cd $Q/run && find . -name '*.json' -size -2M -o -name '*.md' -o -name '*.html' \
      -o -name '*.png' -size -3M -o -name 'events.out.tfevents*' -size -4M \
      | grep -v '/shards/\|/checkpoints/' | tar -cf - -T - 2>/dev/null) | (mkdir -p "$OUT/run" \
@@ -160,6 +172,10 @@ for stage in "$@"; do
     pipeline-bg)
       bg pipeline "python -m fwm pipeline --preset cubes-paper --device $DEV --out $Q/run \
         $OVERRIDES" ;;
+    sweep-bg)
+      bg sweep "python benchmarks/recipe_sweep.py --pipeline $Q/run --out $Q/sweep \
+        --device $DEV --parallel ${SWEEP_PARALLEL:-2} ${RECIPES:+--recipes $RECIPES} \
+        --common '${SWEEP_COMMON:---ensemble 5 --epochs 20 --lr 5e-4 --precision bf16-autocast --compile --device $DEV}'" ;;
     wait-collect)
       until grep -aq '^\[2/' $Q/pipeline.log || ! running pipeline \
         || [ $SECONDS -ge $DEADLINE ]; do sleep 5; done
@@ -200,10 +216,10 @@ for stage in "$@"; do
       python -m fwm plan-report $Q/run/plan "${runs[@]}" --out "$OUT/table3" 2>&1 \
         | tail -3 | tee -a "$OUT/session.log" ;;
     wait)
-      while { running pipeline || running experts || running ccd_experts; } \
+      while { running pipeline || running experts || running ccd_experts || running sweep; } \
           && [ $SECONDS -lt $DEADLINE ]; do
         sleep 15; log "$(step) | $(last $Q/pipeline.log) | experts: $(last $Q/experts.log)\
- | ccd experts: $(last $Q/ccd_experts.log)"
+ | ccd experts: $(last $Q/ccd_experts.log) | sweep: $(last $Q/sweep.log)"
       done ;;
     *) log "unknown stage $stage"; exit 2 ;;
   esac

@@ -1,0 +1,184 @@
+"""Issue 11's recipe sweep: training recipes side by side on one pipeline's data and sets.
+
+Trains one ``fwm train`` run per recipe on a pipeline run's training data (``--pipeline``,
+e.g. ``fwm pipeline --preset cubes-paper``'s directory), each with the same ``--common`` flags
+and its own, ``--parallel`` at a time on the same device (subprocesses sharing the GPU: their
+speeds are not comparable, their metrics are), then evaluates each with ``fwm evaluate`` on the
+pipeline's evaluation and ranking sets once the pipeline has made them, and tabulates every
+run beside the pipeline's own model (the baseline): Table 2's cells (per-coordinate RMSE t > 0,
+Hits@1; mean ± 95 % t-interval over members), Hits@1 at ε = 1 and 2 cm, the ensemble's Hits@1
+and the training time. A run cut short resumes (``fwm train --resume``); a finished step is
+skipped, so the command can be repeated. ``--table-only`` re-makes the table from what exists.
+
+    python benchmarks/recipe_sweep.py --pipeline /tmp/fwm-q/run --out /tmp/fwm-q/sweep \
+        --recipes cosine_1e-3 latent64 --parallel 2 \
+        --common "--ensemble 5 --epochs 20 --precision bf16-autocast --compile --device cuda"
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+from dataset.fileio import atomic_write_text
+from training.metrics import mean_ci95
+
+RECIPES = {
+    "cosine_1e-3": "--lr 1e-3 --lr-schedule cosine --warmup-steps 500",
+    "cosine_5e-4_e40": "--lr 5e-4 --lr-schedule cosine --epochs 40",
+    "latent64": "--latent-dim 64",
+    "margin64": "--margin 64",
+    "batch1024_2e-3": "--batch-size 1024 --lr 2e-3",
+    "lr2e-4": "--lr 2e-4",
+}
+"""Named recipes (flags on top of ``--common``), one change each against the baseline, in the
+order of the sweep; ``name=FLAGS`` on the command line adds one."""
+EVAL_SETS = ("eval_train", "eval_zero_shot", "ranking_train", "ranking_zero_shot")
+"""The pipeline's evaluation steps (and directories under its ``data/``)."""
+
+
+def parse_args() -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--pipeline", required=True, help="fwm pipeline run directory")
+    p.add_argument("--out", required=True, help="directory of the sweep's runs and table")
+    p.add_argument("--recipes", nargs="+", default=list(RECIPES),
+                   help=f"names of {list(RECIPES)} or NAME=FLAGS")
+    p.add_argument("--common", default="", help="fwm train flags of every recipe")
+    p.add_argument("--parallel", type=int, default=1, help="trainings at once")
+    p.add_argument("--device", default="cpu", help="fwm evaluate's device")
+    p.add_argument("--table-only", action="store_true")
+    return p.parse_args()
+
+
+def recipe_flags(spec: str) -> tuple[str, str]:
+    """``(name, flags)`` of a recipe name or ``NAME=FLAGS``."""
+    name, sep, flags = spec.partition("=")
+    if sep:
+        return name, flags
+    if name not in RECIPES:
+        raise SystemExit(f"recipe_sweep: unknown recipe {name!r} (known: {', '.join(RECIPES)})")
+    return name, RECIPES[name]
+
+
+def log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def step_done(pipeline: Path, step: str) -> bool:
+    """Whether the pipeline's ``status.json`` marks ``step`` done."""
+    try:
+        status = json.loads((pipeline / "status.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return bool(status.get("steps", {}).get(step, {}).get("done"))
+
+
+def wait_for(pipeline: Path, steps: tuple[str, ...]) -> None:
+    """Block until every step of ``steps`` is done (the pipeline runs beside the sweep)."""
+    while not all(step_done(pipeline, s) for s in steps):
+        time.sleep(10)
+
+
+def run(cmd: list[str], log_path: Path) -> int:
+    """Run ``cmd`` with its output appended to ``log_path``; its exit status."""
+    with open(log_path, "a") as f:
+        f.write(f"$ {shlex.join(cmd)}\n")
+        f.flush()
+        return subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode
+
+
+def train_and_evaluate(name: str, flags: str, args: argparse.Namespace) -> None:
+    """One recipe: train (or resume, or skip when finished), then evaluate once the pipeline's
+    sets exist."""
+    pipeline, out = Path(args.pipeline), Path(args.out) / name
+    logf = Path(args.out) / f"{name}.log"
+    if not (out / "summary.json").exists():
+        resume = ["--resume"] if (out / "config.json").exists() else []
+        cmd = [sys.executable, "-m", "fwm", "train", "--data", str(pipeline / "data" / "train"),
+               "--out", str(out), *shlex.split(args.common), *shlex.split(flags), *resume]
+        t0 = time.time()
+        log(f"{name}: training ({flags})")
+        rc = run(cmd, logf)
+        log(f"{name}: training exit {rc} after {time.time() - t0:.0f} s")
+        if rc:
+            return
+    if not (out / "metrics.json").exists():
+        wait_for(pipeline, EVAL_SETS)
+        rc = run([sys.executable, "-m", "fwm", "evaluate", str(out), "--device", args.device,
+                  "--data", *(str(pipeline / "data" / s) for s in EVAL_SETS)], logf)
+        log(f"{name}: evaluate exit {rc}")
+
+
+def _cell(values: list[float] | None, scale: float, digits: int) -> str:
+    if not values:
+        return "–"
+    mean, ci = mean_ci95([v * scale for v in values])
+    return f"{mean:.{digits}f} ± {ci:.{digits}f}"
+
+
+def row(name: str, flags: str, run_dir: Path) -> dict[str, Any] | None:
+    """The table's numbers of one evaluated run (None if it has no metrics yet)."""
+    try:
+        metrics = json.loads((run_dir / "metrics.json").read_text())
+        summary = json.loads((run_dir / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    out: dict[str, Any] = dict(recipe=name, flags=flags, run=str(run_dir),
+                               members=metrics["members"], train_s=summary.get("wall_s"))
+    for split in ("train", "zero_shot"):
+        s = metrics["summary"].get(split, {})
+        by_eps = s.get("hits_at_1_by_eps", {})
+        out[split] = dict(rmse_cm=s.get("rmse_per_coord_traj_cm"), hits=s.get("hits_at_1"),
+                          hits_1cm=by_eps.get("0.01"), hits_2cm=by_eps.get("0.02"),
+                          ensemble_hits=s.get("ensemble_hits_at_1"))
+    return out
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    """Markdown: one line per recipe, train then zero-shot cells."""
+    head = ("| recipe | flags | train s | split | RMSE t > 0 (cm) | Hits@1 (%) | Hits@1 ε 1 cm |"
+            " Hits@1 ε 2 cm | ensemble Hits@1 |")
+    lines = [head, "|" + "---|" * 9]
+    for r in rows:
+        for split in ("train", "zero_shot"):
+            c = r[split]
+            lines.append(
+                f"| {r['recipe']} | `{r['flags']}` | {r['train_s'] or 0:.0f} | {split} | "
+                f"{_cell(c['rmse_cm'], 1, 2)} | {_cell(c['hits'], 100, 1)} | "
+                f"{_cell(c['hits_1cm'], 100, 1)} | {_cell(c['hits_2cm'], 100, 1)} | "
+                f"{_cell(c['ensemble_hits'], 100, 1)} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_table(args: argparse.Namespace, recipes: list[tuple[str, str]]) -> None:
+    """``OUT/sweep.md`` and ``OUT/sweep.json`` over the baseline and the evaluated recipes."""
+    out = Path(args.out)
+    runs = [("baseline", "(the pipeline's model)", Path(args.pipeline) / "model")]
+    runs += [(n, f, out / n) for n, f in recipes]
+    rows = [r for r in (row(*x) for x in runs) if r is not None]
+    atomic_write_text(out / "sweep.json", json.dumps(dict(common=args.common, rows=rows),
+                                                      indent=2))
+    atomic_write_text(out / "sweep.md", f"common flags: `{args.common}`\n\n{table(rows)}")
+    print(table(rows))
+
+
+def main() -> None:
+    args = parse_args()
+    recipes = [recipe_flags(s) for s in args.recipes]
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    if not args.table_only:
+        wait_for(Path(args.pipeline), ("collect",))
+        with ThreadPoolExecutor(max(1, args.parallel)) as pool:
+            list(pool.map(lambda r: train_and_evaluate(*r, args), recipes))
+    write_table(args, recipes)
+
+
+if __name__ == "__main__":
+    main()

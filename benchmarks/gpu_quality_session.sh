@@ -60,7 +60,7 @@
 #                 (recipe_sweep.py): once the pipeline has collected, one `fwm train` per
 #                 recipe of $RECIPES (default: all of recipe_sweep.py's, in order) on its data,
 #                 $SWEEP_PARALLEL (default 2) at a time, flags $SWEEP_COMMON (default 5
-#                 members, 20 epochs, bf16-autocast, compiled), each evaluated on the
+#                 members and the preset's recipe), each evaluated on the
 #                 pipeline's sets once they exist; the table ($OUT/sweep/sweep.md) has the
 #                 pipeline's model as the baseline
 #   wait          wait for the pipeline (and the -bg experts and sweep, if started) until
@@ -75,9 +75,10 @@ trap 'log "stopped by SIGTERM"; copy_outputs; bundle; exit 143' TERM  # a call c
 # (or by `timeout`) still brings back what the stage wrote so far
 DEADLINE=${DEADLINE:-560}; DEV=${DEV:-cuda}
 OVERRIDES=${OVERRIDES:-collect.worlds=10240 collect.transitions=204800 train.ensemble=5
-  train.epochs=20 train.lr=5e-4 evaluate.episodes=64 evaluate.examples=200 evaluate.worlds=512
+  evaluate.episodes=64 evaluate.examples=200 evaluate.worlds=512
   plan.episodes=20 plan.worlds=100 plan.failed_pick_radius=0.02
-  plan.memory_budget=17179869184}  # the preset (v4) trains in bf16-autocast, compiled
+  plan.memory_budget=17179869184}  # the preset (v5) trains issue 11's recipe: 20 epochs,
+# cosine from 1e-3 after 500 warm-up steps, bf16-autocast, compiled
 OVERRIDES="$OVERRIDES ${MORE_OVERRIDES:-}"  # MORE_OVERRIDES: added to the default (or given) ones
 OVERRIDES=${OVERRIDES//$'\n'/ }  # one line: bg pastes it into a bash -c script
 log() { echo "[$(date +%T)] $*" | tee -a "$OUT/session.log"; }
@@ -175,7 +176,8 @@ for stage in "$@"; do
     sweep-bg)
       bg sweep "python benchmarks/recipe_sweep.py --pipeline $Q/run --out $Q/sweep \
         --device $DEV --parallel ${SWEEP_PARALLEL:-2} ${RECIPES:+--recipes $RECIPES} \
-        --common '${SWEEP_COMMON:---ensemble 5 --epochs 20 --lr 5e-4 --precision bf16-autocast --compile --device $DEV}'" ;;
+        --common '${SWEEP_COMMON:---ensemble 5 --epochs 20 --lr 1e-3 --lr-schedule cosine \
+        --warmup-steps 500 --precision bf16-autocast --compile --device $DEV}'" ;;
     wait-collect)
       until grep -aq '^\[2/' $Q/pipeline.log || ! running pipeline \
         || [ $SECONDS -ge $DEADLINE ]; do sleep 5; done

@@ -11,8 +11,9 @@ and the training time. A run cut short resumes (``fwm train --resume``); a finis
 skipped, so the command can be repeated. ``--table-only`` re-makes the table from what exists.
 
     python benchmarks/recipe_sweep.py --pipeline /tmp/fwm-q/run --out /tmp/fwm-q/sweep \
-        --recipes cosine_1e-3 latent64 --parallel 2 \
-        --common "--ensemble 5 --epochs 20 --precision bf16-autocast --compile --device cuda"
+        --recipes lr2e-3 epochs40 --parallel 2 --device cuda --common "--ensemble 5 --epochs 20 \
+        --lr 1e-3 --lr-schedule cosine --warmup-steps 500 --precision bf16-autocast --compile \
+        --device cuda"
 """
 
 from __future__ import annotations
@@ -31,15 +32,18 @@ from dataset.fileio import atomic_write_text
 from training.metrics import mean_ci95
 
 RECIPES = {
-    "cosine_1e-3": "--lr 1e-3 --lr-schedule cosine --warmup-steps 500",
-    "cosine_5e-4_e40": "--lr 5e-4 --lr-schedule cosine --epochs 40",
-    "latent64": "--latent-dim 64",
+    "lr2e-3": "--lr 2e-3",
+    "epochs40": "--epochs 40",
     "margin64": "--margin 64",
-    "batch1024_2e-3": "--batch-size 1024 --lr 2e-3",
-    "lr2e-4": "--lr 2e-4",
+    "batch1024": "--batch-size 1024 --lr 2e-3",
+    "latent16": "--latent-dim 16",
+    "constant_5e-4": "--lr 5e-4 --lr-schedule constant --warmup-steps 0",
 }
-"""Named recipes (flags on top of ``--common``), one change each against the baseline, in the
-order of the sweep; ``name=FLAGS`` on the command line adds one."""
+"""Named recipes (flags on top of ``--common``, by default the presets' recipe: 20 epochs, cosine
+from 1e-3 after 500 warm-up steps), one change each, in the order of the sweep; ``NAME=FLAGS``
+on the command line adds one. The first sweep's (2026-12-22, on a constant 5e-4 for 20 epochs):
+``--lr 1e-3 --lr-schedule cosine --warmup-steps 500`` (adopted), ``--lr 5e-4 --lr-schedule
+cosine --epochs 40``, ``--latent-dim 64``, ``--margin 64``, ``--batch-size 1024 --lr 2e-3``."""
 EVAL_SETS = ("eval_train", "eval_zero_shot", "ranking_train", "ranking_zero_shot")
 """The pipeline's evaluation steps (and directories under its ``data/``)."""
 
@@ -120,7 +124,7 @@ def _cell(values: list[float] | None, scale: float, digits: int) -> str:
     if not values:
         return "–"
     mean, ci = mean_ci95([v * scale for v in values])
-    return f"{mean:.{digits}f} ± {ci:.{digits}f}"
+    return f"{mean:.{digits}f}" + (f" ± {ci:.{digits}f}" if len(values) > 1 else "")
 
 
 def row(name: str, flags: str, run_dir: Path) -> dict[str, Any] | None:

@@ -14,7 +14,8 @@
 #   aot           the same with only the kernels of `fwm sim kernels` (built on a CPU, carried as
 #                 .offline-gpu/warp-cache.tar.xz) in a new cache /tmp/aot-cache: what they save
 #                 of a cold start; $OUT/compiled_aot*.txt lists the modules still compiled on
-#                 the GPU (those `fwm sim kernels` lacks; also compiled_cold/warm*.txt)
+#                 the GPU (those `fwm sim kernels` lacks; also compiled_cold/warm*.txt), and
+#                 $OUT/modules_<stage>*.txt every module Warp loaded, with its time
 #   warm          the same in a new process, in the cache the last `cold` or `aot` filled (warm
 #                 start-up); e.g. COLLECT_WORLDS="10240 20480 32768" TAG=wide for fuller waves
 #                 (TAG names the JSON: collect_warm_wide.json); POLICY_THREADS="16 1": one row
@@ -142,8 +143,10 @@ for stage in "$@"; do
           ${POLICY_THREADS:+--policy-threads $POLICY_THREADS} ${TIMESTEP:+--timestep $TIMESTEP} \
           ${PROFILE:+--profile "$OUT/collect_${stage}${TAG:+_$TAG}"} \
           --out "$OUT/collect_${stage}${TAG:+_$TAG}.json" ) 2>&1 | tr '\r' '\n' \
-        | tee >(grep -a '^Module .*(compiled)' >"$OUT/compiled_${stage}${TAG:+_$TAG}.txt") \
-        | grep --line-buffered -v '^Module \|it/s\]$' | tee -a "$OUT/session.log" ;;
+        | tee $Q/collect.log | grep --line-buffered -v '^Module \|it/s\]$' \
+        | tee -a "$OUT/session.log"
+      grep -a '^Module ' $Q/collect.log >"$OUT/modules_${stage}${TAG:+_$TAG}.txt"
+      grep -a '(compiled)' $Q/collect.log >"$OUT/compiled_${stage}${TAG:+_$TAG}.txt" ;;
     physics)  # issue 10: world-steps/s per env, side by side with plain MuJoCo
       for e in ${PHYSICS_ENVS:-cubes shapes}; do
         ( [ -s $Q/cache ] && export WARP_CACHE_PATH=$(cat $Q/cache)

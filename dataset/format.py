@@ -70,9 +70,9 @@ takes 11.9 kB before compression instead of the 109 kB of its float images.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import shutil
-import zipfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -83,7 +83,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from dataset.fileio import TMP_PREFIX, atomic_open, atomic_write_bytes
+from dataset.fileio import TMP_PREFIX, atomic_open, atomic_write_bytes, write_zip
 from sim.blocks import WORKSPACE_HI, WORKSPACE_LO
 from sim.config import describe_mismatch, resume_mismatch
 from sim.observation import (
@@ -491,13 +491,23 @@ class DatasetWriter:
         atomic_write_bytes(self.path / MANIFEST, json.dumps(self.manifest, indent=2).encode())
 
 
-def write_npz(file: BinaryIO, arrays: dict[str, np.ndarray]) -> None:
+def write_npz(file: BinaryIO, arrays: dict[str, np.ndarray], threads: int | None = None) -> None:
     """``arrays`` as an npz archive (what ``np.savez_compressed`` writes, at
-    :data:`SHARD_ZLIB_LEVEL`); ``np.load`` reads it."""
-    with zipfile.ZipFile(file, "w", zipfile.ZIP_DEFLATED, compresslevel=SHARD_ZLIB_LEVEL) as zf:
-        for key, value in arrays.items():
-            with zf.open(f"{key}.npy", "w", force_zip64=True) as member:
-                np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
+    :data:`SHARD_ZLIB_LEVEL`, deflated on ``threads`` threads by
+    :func:`dataset.fileio.write_zip`); ``np.load`` reads it."""
+    write_zip(file, ((f"{key}.npy", _npy_parts(value)) for key, value in arrays.items()),
+              SHARD_ZLIB_LEVEL, threads)
+
+
+def _npy_parts(value: np.ndarray) -> tuple[bytes, np.ndarray]:
+    """The ``.npy`` file of ``value`` (format 1.0, C order) as its header and its data's bytes,
+    the data not copied when ``value`` is C-contiguous."""
+    arr = np.asarray(value, order="C")
+    if arr.dtype.hasobject:
+        raise DatasetError(f"object arrays cannot be stored in a shard (dtype {arr.dtype})")
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, np.lib.format.header_data_from_array_1_0(arr))
+    return header.getvalue(), arr.reshape(-1).view(np.uint8)
 
 
 # --------------------------------------------------------------------- loading

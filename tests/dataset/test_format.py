@@ -3,6 +3,7 @@ round trip, observation rebuild against FactoredState, transitions, corruption, 
 
 from __future__ import annotations
 
+import io
 import json
 import zipfile
 from dataclasses import dataclass
@@ -529,14 +530,28 @@ def test_ranking_round_trip(recorded, tmp_path):
 
 
 def test_write_npz_is_an_npz_at_the_shard_level(tmp_path):
+    rng = np.random.default_rng(0)
     arrays = dict(crops=np.arange(6000, dtype=np.uint8).reshape(10, 600) % 7,
-                  pos=np.linspace(0, 1, 30, dtype=np.float32).reshape(10, 3))
+                  pos=np.linspace(0, 1, 30, dtype=np.float32).reshape(10, 3),
+                  scalar=np.array(5, np.int64), empty=np.zeros((0, 3), np.float32),
+                  fortran=np.asfortranarray(rng.random((5, 4))), strided=rng.random((6, 4))[:, ::2],
+                  flags=np.array([True, False]), nan=np.array([np.nan, 1.0], np.float32))
     with open(tmp_path / "a.npz", "wb") as f:
-        dataset.format.write_npz(f, arrays)
+        dataset.format.write_npz(f, arrays, threads=2)
     with np.load(tmp_path / "a.npz") as z:
-        assert sorted(z.files) == ["crops", "pos"]
+        assert sorted(z.files) == sorted(arrays)
         for k, v in arrays.items():
             np.testing.assert_array_equal(z[k], v)
-            assert z[k].dtype == v.dtype
+            assert z[k].dtype == v.dtype and z[k].shape == v.shape
     with zipfile.ZipFile(tmp_path / "a.npz") as zf:
         assert {i.compress_type for i in zf.infolist()} == {zipfile.ZIP_DEFLATED}
+        assert zf.testzip() is None
+    with open(tmp_path / "a.npz", "rb") as f, np.load(tmp_path / "a.npz") as z:
+        same = io.BytesIO()
+        np.savez(same, **{k: z[k] for k in z.files})  # what numpy itself stores for them
+        mine = zipfile.ZipFile(f)
+        theirs = zipfile.ZipFile(same)
+        assert {n: mine.read(n) for n in mine.namelist()} == {
+            n: theirs.read(n) for n in theirs.namelist()}
+    with pytest.raises(DatasetError, match="object arrays"):
+        dataset.format.write_npz(io.BytesIO(), dict(o=np.array([None])))

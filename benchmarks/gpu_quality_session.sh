@@ -63,7 +63,8 @@
 #                 $SWEEP_PARALLEL (default 2) at a time, flags $SWEEP_COMMON (default 5
 #                 members and the preset's recipe), each evaluated on the
 #                 pipeline's sets once they exist; the table ($OUT/sweep/sweep.md) has the
-#                 pipeline's model as the baseline
+#                 pipeline's model as the baseline; RECIPES="fwm_ae no_rgb ..." (the
+#                 ablations' names): Table 2 of them beside it ($OUT/sweep/table2)
 #   wait          wait for the pipeline (and the -bg experts and sweep, if started) until
 #                 they end or the call has run $DEADLINE s
 # Progress is timestamped in session.log; the pipeline's log and small outputs are copied beside
@@ -99,7 +100,8 @@ copy_outputs() {  # small files only: logs, configs, summaries, metrics, the rep
   cp $Q/expert_all_tasks.json $Q/ccd_experts.json "$OUT/" 2>/dev/null
   cp $Q/sweep.log "$OUT/" 2>/dev/null
   [ -d $Q/sweep ] && (cd $Q && find sweep -name '*.json' -size -2M -o -name '*.md' \
-     -o -name '*.log' -size -1M -o -name 'events.out.tfevents*' -size -4M | grep -v '/checkpoints/' | tar -cf - -T - \
+     -o -name '*.png' -size -3M -o -name '*.log' -size -1M \
+     -o -name 'events.out.tfevents*' -size -4M | grep -v '/checkpoints/' | tar -cf - -T - \
      2>/dev/null) | tar -xf - -C "$OUT"
   [ -d $Q/run ] || return 0
   (cd $Q/run && find . -name '*.json' -size -2M -o -name '*.md' -o -name '*.html' \

@@ -30,6 +30,8 @@ from typing import Any
 
 from dataset.fileio import atomic_write_text
 from training.metrics import mean_ci95
+from training.report import report
+from training.train import ABLATIONS
 
 RECIPES = {
     "lr2e-3": "--lr 2e-3",
@@ -38,12 +40,13 @@ RECIPES = {
     "batch1024": "--batch-size 1024 --lr 2e-3",
     "latent16": "--latent-dim 16",
     "constant_5e-4": "--lr 5e-4 --lr-schedule constant --warmup-steps 0",
-}
+} | {name: f"--ablation {name}" for name in ABLATIONS if name != "fwm"}
 """Named recipes (flags on top of ``--common``, by default the presets' recipe: 20 epochs, cosine
-from 1e-3 after 500 warm-up steps), one change each, in the order of the sweep; ``NAME=FLAGS``
-on the command line adds one. The first sweep's (2026-12-22, on a constant 5e-4 for 20 epochs):
-``--lr 1e-3 --lr-schedule cosine --warmup-steps 500`` (adopted), ``--lr 5e-4 --lr-schedule
-cosine --epochs 40``, ``--latent-dim 64``, ``--margin 64``, ``--batch-size 1024 --lr 2e-3``."""
+from 1e-3 after 500 warm-up steps), one change each, in the order of the sweep, then Table 2's
+ablations (named as ``--ablation``); ``NAME=FLAGS`` on the command line adds one. The first
+sweep's (2026-12-22, on a constant 5e-4 for 20 epochs): ``--lr 1e-3 --lr-schedule cosine
+--warmup-steps 500`` (adopted), ``--lr 5e-4 --lr-schedule cosine --epochs 40``, ``--latent-dim
+64``, ``--margin 64``, ``--batch-size 1024 --lr 2e-3``."""
 EVAL_SETS = ("eval_train", "eval_zero_shot", "ranking_train", "ranking_zero_shot")
 """The pipeline's evaluation steps (and directories under its ``data/``)."""
 
@@ -162,7 +165,8 @@ def table(rows: list[dict[str, Any]]) -> str:
 
 
 def write_table(args: argparse.Namespace, recipes: list[tuple[str, str]]) -> None:
-    """``OUT/sweep.md`` and ``OUT/sweep.json`` over the baseline and the evaluated recipes."""
+    """``OUT/sweep.md`` and ``OUT/sweep.json`` over the baseline and the evaluated recipes, and
+    where ablations were evaluated, Table 2 of them beside the baseline (``OUT/table2``)."""
     out = Path(args.out)
     runs = [("baseline", "(the pipeline's model)", Path(args.pipeline) / "model")]
     runs += [(n, f, out / n) for n, f in recipes]
@@ -171,6 +175,15 @@ def write_table(args: argparse.Namespace, recipes: list[tuple[str, str]]) -> Non
                                                       indent=2))
     atomic_write_text(out / "sweep.md", f"common flags: `{args.common}`\n\n{table(rows)}")
     print(table(rows))
+    ablations = [Path(r["run"]) for r in rows[1:] if ablation(Path(r["run"])) != "fwm"]
+    if ablations and rows[0]["recipe"] == "baseline":
+        report([Path(rows[0]["run"]), *ablations], out / "table2", overwrite=True)
+        print(f"Table 2 of the baseline and {len(ablations)} ablation(s) -> {out / 'table2'}")
+
+
+def ablation(run_dir: Path) -> str:
+    """The ``--ablation`` a training run was made with."""
+    return json.loads((run_dir / "config.json").read_text())["train"]["ablation"]
 
 
 def main() -> None:

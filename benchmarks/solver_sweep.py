@@ -66,6 +66,8 @@ VARIANTS = {
     "pyr_it10": (replace(FAST, iterations=10, ls_iterations=10), Schedule(), STEP),
     "ell_imp1_it5": (replace(FAST, cone="elliptic"), Schedule(), STEP),
     "fast_short": (FAST, SHORT, STEP),
+    "transit100": (FAST, Schedule(approach=100, retreat=100), STEP),
+    "transit80": (FAST, Schedule(approach=80, retreat=80), STEP),
     "dt3": (FAST, Schedule.at_timestep(0.003), 0.003),
     "dt4": (FAST, Schedule.at_timestep(0.004), 0.004),
     "ccd16": (replace(FAST, ccd_iterations=16, ccd_tolerance=1e-4), Schedule(), STEP),

@@ -8,7 +8,9 @@
 # tqdm (the first call, while it carries the pack's first part). Stages, several per call allowed:
 #   torch         compiled decision latency of the GNN formulations $VARIANTS (gnn_variants.py),
 #                 20 and 1 members (torch only)
-#   train-speed   the compiled training step, 20 members (torch only)
+#   train-speed   the compiled training step, 20 members (torch only); COMPILE_MODES="default
+#                 reduce-overhead": a row per torch.compile mode (CUDA graphs for the step);
+#                 TRAIN_PRECISIONS (default "bf16-autocast tf32")
 #   cold          collect_throughput.py, 8,192 worlds ($COLLECT_WORLDS: one row per count), in
 #                 a new empty kernel cache /tmp/cold-cache (start-up + rate)
 #   aot           the same with only the kernels of `fwm sim kernels` (built on a CPU, carried as
@@ -126,7 +128,8 @@ for stage in "$@"; do
       for v in committed ${AB:+ab}; do
         ( [ $v = ab ] && export PYTHONPATH=$AB:$PYTHONPATH
           python benchmarks/train_throughput.py --device $DEV --members 20 --batches 10 \
-            --warmup 2 --precisions bf16-autocast tf32 --compile \
+            --warmup 2 --precisions ${TRAIN_PRECISIONS:-bf16-autocast tf32} --compile \
+            ${COMPILE_MODES:+--compile-modes $COMPILE_MODES} \
             --out "$OUT/train_throughput_compile_$v.json" ) 2>&1 \
           | grep --line-buffered -v 'Warning\|check(' | tee -a "$OUT/session.log"
       done ;;

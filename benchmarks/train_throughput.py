@@ -78,12 +78,12 @@ def batch_source(args: argparse.Namespace, device: torch.device,
 
 def time_steps(ens: VectorizedEnsemble, get_batch: Callable, pool: int, batch_size: int,
                steps: int, warmup: int, device: torch.device, precision: str = "fp32",
-               compile: bool = False) -> float:
+               compile: bool = False, mode: str | None = None) -> float:
     """Seconds for ``steps`` training steps of ``ens`` (after ``warmup`` untimed steps, which
-    also compile) in ``precision``, with the loss compiled if ``compile``
-    (:func:`training.train.loss_function`)."""
+    also compile) in ``precision``, with the loss compiled if ``compile`` in torch.compile's
+    ``mode`` (:func:`training.train.loss_function`)."""
     opt = make_optimizer(ens)
-    loss_fn = loss_function(ens, compile)
+    loss_fn = loss_function(ens, compile, mode)
     seeds = ens.seeds
     idx = member_batch_indices(pool, batch_size, seeds, epoch=0)
     gens = [torch.Generator().manual_seed(s) for s in seeds]
@@ -116,6 +116,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="vectorised step timed in each (sequential: the first, eager)")
     p.add_argument("--compile", action="store_true",
                    help="also time each precision with the loss compiled (PRECISION+compile)")
+    p.add_argument("--compile-modes", nargs="+", default=["default"],
+                   help="torch.compile modes of the compiled rows, e.g. default reduce-overhead "
+                        "(CUDA graphs; rows PRECISION+compile:MODE)")
     p.add_argument("--out", help="JSON results file")
     args = p.parse_args(argv)
     if args.threads:
@@ -129,11 +132,14 @@ def main(argv: list[str] | None = None) -> int:
     for m in args.members:
         seeds = list(range(m))
         vec_by = {}
-        for precision, compile in product(args.precisions, (False, True)[: 1 + args.compile]):
+        modes = [None, *(args.compile_modes if args.compile else [])]
+        for precision, mode in product(args.precisions, modes):
             ens = VectorizedEnsemble(cfg, seeds).to(device)
-            vec_by[precision + "+compile" * compile] = time_steps(
-                ens, get_batch, pool, args.batch_size, args.batches, args.warmup, device,
-                precision, compile)
+            name = precision + ("" if mode is None else "+compile" + (
+                "" if mode == "default" else f":{mode}"))
+            vec_by[name] = time_steps(ens, get_batch, pool, args.batch_size, args.batches,
+                                      args.warmup, device, precision, mode is not None,
+                                      None if mode in (None, "default") else mode)
             del ens
         vec = vec_by[args.precisions[0]]
         seq = 0.0

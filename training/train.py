@@ -432,10 +432,12 @@ def evaluate_transitions(ens: VectorizedEnsemble, frames: Frames, idx: torch.Ten
     return out
 
 
-def loss_function(ens: VectorizedEnsemble, compile: bool = False) -> Callable:
+def loss_function(ens: VectorizedEnsemble, compile: bool = False,
+                  mode: str | None = None) -> Callable:
     """``ens.loss``, or its :func:`torch.compile` (forward and backward; one graph per batch
-    shape) where ``compile`` asks: what :func:`train_step` calls."""
-    return torch.compile(ens.loss, dynamic=False) if compile else ens.loss
+    shape; ``mode`` as torch.compile's, e.g. ``"reduce-overhead"`` for CUDA graphs, whose
+    outputs a later step overwrites) where ``compile`` asks: what :func:`train_step` calls."""
+    return torch.compile(ens.loss, dynamic=False, mode=mode) if compile else ens.loss
 
 
 def train_step(ens: VectorizedEnsemble, opt: torch.optim.Optimizer, batch: TransitionBatch,

@@ -11,7 +11,8 @@ predictions and the choices of ``--worlds`` worlds against the first variant's:
 - ``gram``: the eighth session's first form of it: the edge LayerNorm's statistics from a
   K x K Gram product of the projections, then one pointwise map over the K x K edges and the
   sum over senders (on an H200 inductor still wrote two edge-sized tensors);
-- ``committed_cdt``: the committed layer compiled with inductor's coordinate-descent tuning;
+- ``committed_cdt``, ``committed_autotune``, ``committed_cudagraphs``: the committed layer
+  compiled with inductor's coordinate-descent tuning, matmul autotuning, or CUDA graphs;
 - ``edges``: the layer before both, which builds the ``K × K × H`` edge activations,
   subtracts the self-edge off their diagonal and multiplies strided weight blocks (kept here
   as the reference).
@@ -90,10 +91,14 @@ def _offdiag(k: int, device) -> torch.Tensor:
 
 VARIANTS = {"committed": (COMMITTED, {}),
             "committed_cdt": (COMMITTED, {"coordinate_descent_tuning": True}),
+            "committed_autotune": (COMMITTED, {"max_autotune": True}),
+            "committed_cudagraphs": (COMMITTED, {"triton.cudagraphs": True}),
             "gram": (forward_gram, {}), "edges": (forward_edges, {})}
 """Name → (``GNNLayer.forward``, inductor options while it compiles): ``committed_cdt`` is the
 committed layer with inductor's coordinate-descent tuning of each Triton kernel's block sizes
-and warps (a compile setting, not a formulation)."""
+and warps, ``committed_autotune`` with inductor's matmul autotuning (Triton templates against
+cuBLAS), ``committed_cudagraphs`` with the decision's kernels replayed as a CUDA graph (compile
+settings, not formulations)."""
 
 
 def run_variant(name: str, ens: VectorizedEnsemble, obs: torch.Tensor, goal_obs: torch.Tensor,

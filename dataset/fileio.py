@@ -6,6 +6,8 @@ one. A Ctrl-C (SIGINT) that arrives while the write is in progress is held back 
 in place and then raised as usual: an interrupt can stop a long job between writes, never in
 the middle of one (``torch.save`` and ``zipfile`` turn an exception raised inside them into an
 unrelated "unexpected pos" error and leave half a file).
+
+:func:`write_zip` writes the zip archives of shards (npz) with the deflate spread over threads.
 """
 
 from __future__ import annotations

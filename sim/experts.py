@@ -41,6 +41,9 @@ PLAN_MATCH_XY = 0.003
 """When choosing a site, an object counts as already in place only this close to its target."""
 IN_PLACE_Z = 0.01
 GRID_STEP = 0.01
+DRAW_WINDOW = 64
+"""Worlds whose new plans are drawn and tracked together (:meth:`OptimalExpert._draw_in_order`):
+a free-spot draw among them redoes the rest of the window, so a window bounds that cost."""
 PLAN_BATCH_ELEMENTS = {"cpu": 2_000_000, "cuda": 32_000_000}
 """Planning scores at most this many (world, site, part, object) combinations per batch."""
 PAD_ZONE_X = (0.03, 0.035)
@@ -223,11 +226,11 @@ class OptimalExpert:
         decision = self._decide(tracked, slots, in_place, pos, he, held)
         xy, free, free_half, exclude = decision
         scored = self._score_sites(np.flatnonzero(replan).tolist(), *state)
-        start, order, alone = 0, np.flatnonzero(replan | free), False
+        start, order = 0, np.flatnonzero(replan | free)
         while start < len(order):  # draws in world order; see _draw_in_order
-            start = self._draw_in_order(order, start, alone, replan, scored, state, targets,
-                                        slots, tracked, in_place, decision)
-            alone = True
+            start = self._draw_in_order(order, start, min(len(order), start + DRAW_WINDOW),
+                                        replan, scored, state, targets, slots, tracked,
+                                        in_place, decision)
         holding = held.any(axis=1)
         xy[holding, 1] -= self._dy[holding]  # a place: the held object's offset from its pick
         out = np.clip(xy, WORKSPACE_LO, WORKSPACE_HI)
@@ -238,25 +241,25 @@ class OptimalExpert:
         self._has_prev[:] = True
         return out
 
-    def _draw_in_order(self, order, start, alone, replan, scored, state, targets, slots,
+    def _draw_in_order(self, order, start, stop, replan, scored, state, targets, slots,
                        tracked, in_place, decision) -> int:
-        """Plan the worlds of ``order[start:]`` that re-plan and put down at free spots those
-        that do, drawing from ``rng`` in world order, as a world-by-world loop would (arrays
-        updated in place). Whether a new plan's first action is a free spot is known only once
-        it is tracked; a world holding something, or every world when ``alone``, is tracked on
-        its own at once, the others together afterwards. An empty hand rarely goes to a free
-        spot at once (only when the new plan's structure stands already); where one does, its
-        draw belongs right after its plan's, so the draws after it are undone: returns where to
-        go on, with ``alone`` (``len(order)`` when done)."""
+        """Plan the worlds of ``order[start:stop]`` that re-plan and put down at free spots
+        those that do, drawing from ``rng`` in world order, as a world-by-world loop would
+        (arrays updated in place). Whether a new plan's first action is a free spot is known
+        only once it is tracked; a world holding something is tracked on its own at once, the
+        others together afterwards. An empty hand rarely goes to a free spot at once (only when
+        the new plan's structure stands already); where one does, its draw belongs right after
+        its plan's, so the draws after it are undone: returns where to go on (``stop`` when
+        done). The window ``stop - start`` bounds what an undo redoes."""
         pos, he, up, held = state
         xy, free, free_half, exclude = decision
         arrays = state, targets, slots, tracked, in_place, decision
         drawn = {}
-        for j in range(start, len(order)):
+        for j in range(start, stop):
             w = order[j]
             if replan[w]:
                 targets[w] = self._choose(scored[w])
-                if not (alone or held[w].any()):
+                if not held[w].any():
                     drawn[w] = j, copy.deepcopy(self.rng.bit_generator.state)
                     continue
                 self._assign(np.array([w]), scored, state, targets, slots)
@@ -265,12 +268,12 @@ class OptimalExpert:
                 xy[w] = self._free_spot(free_half[w], pos[w], he[w], held[w], targets[w],
                                         exclude[w])
         if not drawn:
-            return len(order)
+            return stop
         new = np.array(list(drawn))
         self._assign(new, scored, state, targets, slots)
         self._first_action(new, *arrays)
         if not free[new].any():
-            return len(order)
+            return stop
         w = new[free[new]][0]
         j, self.rng.bit_generator.state = drawn[w]
         xy[w] = self._free_spot(free_half[w], pos[w], he[w], held[w], targets[w], exclude[w])

@@ -29,6 +29,8 @@ from pathlib import Path
 from typing import Any
 
 from dataset.fileio import atomic_write_text
+from pipeline.config import DATA, MODEL
+from pipeline.stages import load_status
 from training.metrics import mean_ci95
 from training.report import report
 from training.train import ABLATIONS
@@ -78,18 +80,9 @@ def log(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
-def step_done(pipeline: Path, step: str) -> bool:
-    """Whether the pipeline's ``status.json`` marks ``step`` done."""
-    try:
-        status = json.loads((pipeline / "status.json").read_text())
-    except (OSError, ValueError):
-        return False
-    return bool(status.get("steps", {}).get(step, {}).get("done"))
-
-
 def wait_for(pipeline: Path, steps: tuple[str, ...]) -> None:
     """Block until every step of ``steps`` is done (the pipeline runs beside the sweep)."""
-    while not all(step_done(pipeline, s) for s in steps):
+    while not all(load_status(pipeline).get(s, {}).get("done") for s in steps):
         time.sleep(10)
 
 
@@ -108,7 +101,7 @@ def train_and_evaluate(name: str, flags: str, args: argparse.Namespace) -> None:
     logf = Path(args.out) / f"{name}.log"
     if not (out / "summary.json").exists():
         resume = ["--resume"] if (out / "config.json").exists() else []
-        cmd = [sys.executable, "-m", "fwm", "train", "--data", str(pipeline / "data" / "train"),
+        cmd = [sys.executable, "-m", "fwm", "train", "--data", str(pipeline / DATA / "train"),
                "--out", str(out), *shlex.split(args.common), *shlex.split(flags), *resume]
         t0 = time.time()
         log(f"{name}: training ({flags})")
@@ -119,7 +112,7 @@ def train_and_evaluate(name: str, flags: str, args: argparse.Namespace) -> None:
     if not (out / "metrics.json").exists():
         wait_for(pipeline, EVAL_SETS)
         rc = run([sys.executable, "-m", "fwm", "evaluate", str(out), "--device", args.device,
-                  "--data", *(str(pipeline / "data" / s) for s in EVAL_SETS)], logf)
+                  "--data", *(str(pipeline / DATA / s) for s in EVAL_SETS)], logf)
         log(f"{name}: evaluate exit {rc}")
 
 
@@ -138,7 +131,8 @@ def row(name: str, flags: str, run_dir: Path) -> dict[str, Any] | None:
     except (OSError, ValueError):
         return None
     out: dict[str, Any] = dict(recipe=name, flags=flags, run=str(run_dir),
-                               members=metrics["members"], train_s=summary.get("wall_s"))
+                               ablation=metrics["ablation"], members=metrics["members"],
+                               train_s=summary.get("wall_s"))
     for split in ("train", "zero_shot"):
         s = metrics["summary"].get(split, {})
         by_eps = s.get("hits_at_1_by_eps", {})
@@ -168,22 +162,17 @@ def write_table(args: argparse.Namespace, recipes: list[tuple[str, str]]) -> Non
     """``OUT/sweep.md`` and ``OUT/sweep.json`` over the baseline and the evaluated recipes, and
     where ablations were evaluated, Table 2 of them beside the baseline (``OUT/table2``)."""
     out = Path(args.out)
-    runs = [("baseline", "(the pipeline's model)", Path(args.pipeline) / "model")]
+    runs = [("baseline", "(the pipeline's model)", Path(args.pipeline) / MODEL)]
     runs += [(n, f, out / n) for n, f in recipes]
     rows = [r for r in (row(*x) for x in runs) if r is not None]
     atomic_write_text(out / "sweep.json", json.dumps(dict(common=args.common, rows=rows),
                                                       indent=2))
     atomic_write_text(out / "sweep.md", f"common flags: `{args.common}`\n\n{table(rows)}")
     print(table(rows))
-    ablations = [Path(r["run"]) for r in rows[1:] if ablation(Path(r["run"])) != "fwm"]
+    ablations = [Path(r["run"]) for r in rows[1:] if r["ablation"] != "fwm"]
     if ablations and rows[0]["recipe"] == "baseline":
         report([Path(rows[0]["run"]), *ablations], out / "table2", overwrite=True)
         print(f"Table 2 of the baseline and {len(ablations)} ablation(s) -> {out / 'table2'}")
-
-
-def ablation(run_dir: Path) -> str:
-    """The ``--ablation`` a training run was made with."""
-    return json.loads((run_dir / "config.json").read_text())["train"]["ablation"]
 
 
 def main() -> None:

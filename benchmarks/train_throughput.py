@@ -138,8 +138,7 @@ def main(argv: list[str] | None = None) -> int:
             name = precision + ("" if mode is None else "+compile" + (
                 "" if mode == "default" else f":{mode}"))
             vec_by[name] = time_steps(ens, get_batch, pool, args.batch_size, args.batches,
-                                      args.warmup, device, precision, mode is not None,
-                                      None if mode in (None, "default") else mode)
+                                      args.warmup, device, precision, mode is not None, mode)
             del ens
         vec = vec_by[args.precisions[0]]
         seq = 0.0
